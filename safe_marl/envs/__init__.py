@@ -1,0 +1,6 @@
+"""Environments: the batched patrol task and its PettingZoo view."""
+
+from safe_marl.envs.config import PatrolConfig
+from safe_marl.envs.patrol import PatrolEnv
+
+__all__ = ["PatrolConfig", "PatrolEnv"]

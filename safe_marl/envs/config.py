@@ -1,0 +1,95 @@
+"""Every constant of the patrol task, in one validated dataclass (also the Hydra schema)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+
+@dataclass
+class PatrolConfig:
+    """The patrol task of the paper's Section V.
+
+    Defaults follow the paper where it gives a value (side-2 square wall, 2 agents, 3 obstacles,
+    5 check-in points, ``a_max = 1``, ``d_s = 0.075``, ``d_c = 0.05``) and DESIGN.md §3 where it
+    does not (``dt = 0.1``, 100-step episodes, a sensing radius covering the whole arena so that
+    all 4 other entities are "nearby", which gives the paper's ~40,000 total reward).
+    """
+
+    n_agents: int = 2
+    #: agents doing Patrolman II's check-in task; the others patrol random waypoints (Patrolman I)
+    checkin_agents: list[int] = field(default_factory=lambda: [1])
+    n_obstacles: int = 3
+    #: fixed obstacle centres, used unless ``random_obstacles`` (then they are drawn per episode)
+    obstacle_positions: list[list[float]] = field(
+        default_factory=lambda: [[-0.45, 0.3], [0.45, 0.25], [0.0, -0.4]]
+    )
+    obstacle_radius: float = 0.15
+    random_obstacles: bool = False
+    #: Patrolman II visits these in order, then starts over
+    checkin_points: list[list[float]] = field(
+        default_factory=lambda: [[-0.75, -0.75], [0.75, -0.75], [0.75, 0.75], [-0.75, 0.75],
+                                 [0.0, 0.05]]
+    )
+    arena_half_size: float = 1.0
+    agent_radius: float = 0.05
+    a_max: float = 1.0
+    dt: float = 0.1
+    max_steps: int = 100
+    d_s: float = 0.075
+    d_c: float = 0.05
+    sensing_radius: float = 3.0
+    reward_collision: float = -50.0
+    reward_safe: float = 50.0
+    reward_checkin: float = 100.0
+    #: extra gap, beyond ``d_s``, of random initial positions and waypoints
+    start_clearance: float = 0.05
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @property
+    def dim(self) -> int:
+        return len(self.checkin_points[0])
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the first impossible setting."""
+        positive = ("a_max", "dt", "d_c", "sensing_radius", "arena_half_size", "obstacle_radius",
+                    "agent_radius")
+        for name in positive:
+            if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
+                raise ValueError(f"PatrolConfig.{name} must be a finite number > 0, "
+                                 f"got {getattr(self, name)!r}")
+        for name in ("d_s", "start_clearance"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"PatrolConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("n_agents", "max_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"PatrolConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.n_obstacles < 0:
+            raise ValueError(f"PatrolConfig.n_obstacles must be >= 0, got {self.n_obstacles}")
+        if any(not 0 <= i < self.n_agents for i in self.checkin_agents):
+            raise ValueError(f"PatrolConfig.checkin_agents {list(self.checkin_agents)} must index "
+                             f"agents 0..{self.n_agents - 1}")
+        if not self.checkin_points or len({len(p) for p in self.checkin_points}) != 1:
+            raise ValueError("PatrolConfig.checkin_points must be a non-empty list of equal-length "
+                             "points")
+        inner = self.arena_half_size - self.agent_radius
+        if any(abs(c) > inner for p in self.checkin_points for c in p):
+            raise ValueError(f"PatrolConfig.checkin_points must lie within +-{inner} (arena minus "
+                             "agent radius)")
+        if not self.random_obstacles:
+            if len(self.obstacle_positions) != self.n_obstacles:
+                raise ValueError(
+                    f"PatrolConfig.obstacle_positions has {len(self.obstacle_positions)} entries "
+                    f"but n_obstacles={self.n_obstacles}; give one centre per obstacle or set "
+                    "random_obstacles=true")
+            if any(len(p) != self.dim for p in self.obstacle_positions):
+                raise ValueError(f"PatrolConfig.obstacle_positions must be {self.dim}-d points")
+        free_area = (2 * self.arena_half_size) ** self.dim
+        disc = math.pi * (self.agent_radius + self.d_s + self.start_clearance) ** 2
+        blocked = self.n_obstacles * math.pi * (self.obstacle_radius + self.d_s) ** 2
+        if self.n_agents * disc + blocked >= 0.5 * free_area:
+            raise ValueError(
+                "no room for a collision-free start: n_agents, n_obstacles, the radii and d_s "
+                f"cover {(self.n_agents * disc + blocked) / free_area:.0%} of the arena (max 50%)")

@@ -1,0 +1,274 @@
+"""PatrolEnv: the paper's two-patrolmen task as a batched TorchRL multi-agent ``EnvBase``."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from safe_marl.envs import patrol_task, physics
+from safe_marl.envs.config import PatrolConfig
+
+GROUP = "agents"
+
+
+class PatrolEnv(EnvBase):
+    """Batched patrol task (paper, Section V) with the data contract of DESIGN.md §2.
+
+    ``batch_size = [num_envs]``; per-agent entries live in the ``"agents"`` group. Dynamics are
+    the exact zero-order-hold double integrator. Actions longer than ``a_max`` are scaled radially
+    onto the ball ``||a|| <= a_max`` (the action spec is the enclosing box, so a uniformly random
+    spec sample can exceed the ball); the applied acceleration is recorded in
+    ``("agents", "applied_acceleration")``. The wall is rigid and inelastic
+    (:func:`~safe_marl.envs.physics.wall_contact`).
+
+    Each step also reports safety diagnostics: per agent the minimal surface gap to any entity or
+    wall, violation flags by kind (gap ``<= d_s``) and targets reached so far in the episode
+    (check-ins for Patrolman II, waypoints for Patrolman I); at the root ``"collision"`` (some
+    agent violates) and ``"violating_pairs"`` (each unordered pair once).
+
+    Args:
+        num_envs: number of parallel arenas.
+        config: task constants; keyword arguments override its fields.
+        device: where every tensor lives.
+        seed: seed of the env's own ``torch.Generator``.
+    """
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        config: PatrolConfig | None = None,
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+        **overrides,
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        base = vars(config).copy() if config is not None else {}
+        self.config = cfg = PatrolConfig(**{**base, **overrides})
+        super().__init__(batch_size=torch.Size([num_envs]), device=device)
+        self.generator = torch.Generator(device=self.device)
+        self._set_seed(seed)
+        f = dict(device=self.device, dtype=torch.float32)
+        n, m, d = cfg.n_agents, cfg.n_obstacles, cfg.dim
+        self.checkin_points = torch.tensor(cfg.checkin_points, **f)
+        self.is_checkin_agent = torch.zeros(n, dtype=torch.bool, device=self.device)
+        self.is_checkin_agent[list(cfg.checkin_agents)] = True
+        fixed = cfg.obstacle_positions if not cfg.random_obstacles else [[0.0] * d] * m
+        self.obstacle_position = torch.tensor(fixed, **f).reshape(m, d).expand(num_envs, m, d)
+        self.obstacle_position = self.obstacle_position.clone()
+        self.obstacle_radius = torch.full((num_envs, m), cfg.obstacle_radius, **f)
+        self.position = torch.zeros(num_envs, n, d, **f)
+        self.velocity = torch.zeros(num_envs, n, d, **f)
+        self.target = torch.zeros(num_envs, n, d, **f)
+        self.checkin_index = torch.zeros(num_envs, n, dtype=torch.long, device=self.device)
+        self.targets_reached = torch.zeros(num_envs, n, dtype=torch.long, device=self.device)
+        self.step_count = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+        self._make_specs()
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        cfg, B = self.config, self.batch_size
+        n, m, d = cfg.n_agents, cfg.n_obstacles, cfg.dim
+        obs_dim = 2 * d + d + 1 + (n - 1) * (2 * d + 1) + m * (d + 2)
+        f = dict(device=self.device, dtype=torch.float32)
+        flag = dict(n=1, device=self.device, dtype=torch.bool)
+        agents = Composite(
+            observation=Unbounded((*B, n, obs_dim), **f),
+            position=Unbounded((*B, n, d), **f),
+            velocity=Unbounded((*B, n, d), **f),
+            applied_acceleration=Unbounded((*B, n, d), **f),
+            min_gap=Unbounded((*B, n, 1), **f),
+            violation_agent=Binary(shape=(*B, n, 1), **flag),
+            violation_obstacle=Binary(shape=(*B, n, 1), **flag),
+            violation_wall=Binary(shape=(*B, n, 1), **flag),
+            targets_reached=Unbounded((*B, n, 1), device=self.device, dtype=torch.long),
+            shape=(*B, n),
+        )
+        obstacles = Composite(
+            position=Unbounded((*B, m, d), **f), radius=Unbounded((*B, m), **f), shape=(*B, m)
+        )
+        self.observation_spec = Composite(
+            {GROUP: agents, "obstacles": obstacles,
+             "collision": Binary(shape=(*B, 1), **flag),
+             "violating_pairs": Unbounded((*B, 1), device=self.device, dtype=torch.long)},
+            shape=B,
+        )
+        self.action_spec = Composite(
+            {GROUP: Composite(action=Bounded(-cfg.a_max, cfg.a_max, (*B, n, d), **f),
+                              shape=(*B, n))},
+            shape=B,
+        )
+        self.reward_spec = Composite(
+            {GROUP: Composite(reward=Unbounded((*B, n, 1), **f), shape=(*B, n))}, shape=B
+        )
+        done = {k: Binary(shape=(*B, 1), **flag) for k in ("done", "terminated", "truncated")}
+        agent_done = {k: Binary(shape=(*B, n, 1), **flag)
+                      for k in ("done", "terminated", "truncated")}
+        self.done_spec = Composite(
+            {**done, GROUP: Composite(agent_done, shape=(*B, n))}, shape=B
+        )
+
+    # ------------------------------------------------------------------ seeding
+    def _set_seed(self, seed: int | None) -> None:
+        self.generator.manual_seed(int(torch.seed() if seed is None else seed) % 2**63)
+
+    # ------------------------------------------------------------------ reset
+    def _reset_mask(self, tensordict: TensorDictBase | None) -> torch.Tensor:
+        all_envs = torch.ones(self.batch_size, dtype=torch.bool, device=self.device)
+        if tensordict is None:
+            return all_envs
+        root = tensordict.get("_reset", None)
+        if root is not None:
+            return root.reshape(self.batch_size)
+        group = tensordict.get((GROUP, "_reset"), None)
+        if group is not None:
+            return group.reshape(*self.batch_size, -1).any(-1)
+        return all_envs
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        cfg = self.config
+        mask = self._reset_mask(tensordict)
+        count = int(mask.sum())
+        if count:
+            clearance = cfg.d_s + cfg.start_clearance
+            if cfg.random_obstacles:
+                no_blockers = self.checkin_points.expand(count, *self.checkin_points.shape)
+                self.obstacle_position[mask] = patrol_task.sample_clear_points(
+                    self.generator, count, cfg.n_obstacles, cfg.obstacle_radius,
+                    clearance + 2 * cfg.agent_radius, cfg.arena_half_size,
+                    no_blockers, torch.full(no_blockers.shape[:-1], cfg.d_c, device=self.device),
+                )
+            obstacles_p, obstacles_r = self.obstacle_position[mask], self.obstacle_radius[mask]
+            self.position[mask] = patrol_task.sample_clear_points(
+                self.generator, count, cfg.n_agents, cfg.agent_radius, clearance,
+                cfg.arena_half_size, obstacles_p, obstacles_r,
+            )
+            self.velocity[mask] = 0.0
+            self.checkin_index[mask] = 0
+            self.targets_reached[mask] = 0
+            self.step_count[mask] = 0
+            self.target[mask] = self._new_targets(mask, obstacles_p, obstacles_r)
+        zeros = torch.zeros_like(self.velocity)
+        out = self._observe(zeros)
+        false = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        out.update({"done": false, "terminated": false, "truncated": false})
+        agent_false = false.unsqueeze(-2).expand(*self.batch_size, self.config.n_agents, 1)
+        for k in ("done", "terminated", "truncated"):
+            out.set((GROUP, k), agent_false.clone())
+        return out
+
+    def _new_targets(self, mask: torch.Tensor, obstacles_p, obstacles_r) -> torch.Tensor:
+        """Current check-in point for Patrolman II, a fresh clear random waypoint for Patrolman I."""
+        cfg = self.config
+        count = int(mask.sum())
+        waypoints = patrol_task.sample_clear_points(
+            self.generator, count, cfg.n_agents, cfg.d_c, cfg.agent_radius + cfg.d_s,
+            cfg.arena_half_size - cfg.agent_radius, obstacles_p, obstacles_r,
+        ) if count else self.target[mask]
+        checkins = self.checkin_points[self.checkin_index[mask] % len(self.checkin_points)]
+        return torch.where(self.is_checkin_agent.unsqueeze(-1), checkins, waypoints)
+
+    # ------------------------------------------------------------------ step
+    def _validated_action(self, tensordict: TensorDictBase) -> torch.Tensor:
+        key = (GROUP, "action")
+        action = tensordict.get(key, None)
+        expected = (*self.batch_size, self.config.n_agents, self.config.dim)
+        if action is None:
+            raise ValueError(f"missing action entry {key}")
+        if tuple(action.shape) != expected:
+            raise ValueError(f"action {key} has shape {tuple(action.shape)}, expected {expected}")
+        if not torch.isfinite(action).all():
+            raise ValueError(f"action {key} contains NaN or inf")
+        return action.to(self.position.dtype)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        cfg = self.config
+        acceleration = physics.clip_to_norm(self._validated_action(tensordict), cfg.a_max)
+        p, v = physics.double_integrator_step(self.position, self.velocity, acceleration, cfg.dt)
+        self.position, self.velocity = physics.wall_contact(
+            p, v, cfg.arena_half_size, cfg.agent_radius
+        )
+        self.step_count += 1
+
+        gaps = self._gaps()
+        checked_in = self.is_checkin_agent & (
+            (self.position - self.target).norm(dim=-1) <= cfg.d_c
+        )
+        entity_gaps = torch.cat(gaps[:2], -1)
+        reward = patrol_task.patrol_reward(
+            entity_gaps, entity_gaps <= cfg.sensing_radius, checked_in, cfg.d_s,
+            cfg.reward_collision, cfg.reward_safe, cfg.reward_checkin,
+        )
+        self._advance_targets(checked_in)
+
+        out = self._observe(acceleration, gaps)
+        out.set((GROUP, "reward"), reward.unsqueeze(-1))
+        truncated = (self.step_count >= cfg.max_steps).unsqueeze(-1)
+        terminated = torch.zeros_like(truncated)
+        out.update({"done": truncated, "terminated": terminated, "truncated": truncated})
+        expand = (*self.batch_size, cfg.n_agents, 1)
+        out.set((GROUP, "done"), truncated.unsqueeze(-1).expand(expand).clone())
+        out.set((GROUP, "terminated"), terminated.unsqueeze(-1).expand(expand).clone())
+        out.set((GROUP, "truncated"), truncated.unsqueeze(-1).expand(expand).clone())
+        return out
+
+    def _advance_targets(self, checked_in: torch.Tensor) -> None:
+        cfg = self.config
+        waypoint_reached = ~self.is_checkin_agent & (
+            (self.position - self.target).norm(dim=-1) <= cfg.d_c
+        )
+        reached = checked_in | waypoint_reached
+        self.targets_reached += reached
+        self.checkin_index += checked_in
+        envs = reached.any(-1)
+        if envs.any():
+            fresh = self._new_targets(envs, self.obstacle_position[envs],
+                                      self.obstacle_radius[envs])
+            keep = ~reached[envs].unsqueeze(-1)
+            self.target[envs] = torch.where(keep, self.target[envs], fresh)
+
+    # ------------------------------------------------------------------ observation
+    def _gaps(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        cfg = self.config
+        return (
+            physics.agent_agent_gaps(self.position, cfg.agent_radius),
+            physics.agent_obstacle_gaps(self.position, cfg.agent_radius,
+                                        self.obstacle_position, self.obstacle_radius),
+            physics.wall_gaps(self.position, cfg.agent_radius, cfg.arena_half_size),
+        )
+
+    def _observe(self, acceleration: torch.Tensor, gaps=None) -> TensorDictBase:
+        cfg = self.config
+        gap_agents, gap_obstacles, gap_walls = self._gaps() if gaps is None else gaps
+        hit_agent, hit_obstacle, hit_wall, pairs = physics.violations(
+            gap_agents, gap_obstacles, gap_walls, cfg.d_s
+        )
+        observation = patrol_task.local_observation(
+            self.position, self.velocity, self.target, self.is_checkin_agent,
+            self.obstacle_position, self.obstacle_radius, gap_agents, gap_obstacles,
+            cfg.sensing_radius,
+        )
+        min_gap = torch.cat([gap_agents, gap_obstacles, gap_walls], -1).amin(-1, keepdim=True)
+        B, n, m = self.batch_size, cfg.n_agents, cfg.n_obstacles
+        agents = TensorDict(
+            observation=observation,
+            position=self.position.clone(),
+            velocity=self.velocity.clone(),
+            applied_acceleration=acceleration,
+            min_gap=min_gap,
+            violation_agent=hit_agent.unsqueeze(-1),
+            violation_obstacle=hit_obstacle.unsqueeze(-1),
+            violation_wall=hit_wall.unsqueeze(-1),
+            targets_reached=self.targets_reached.unsqueeze(-1).clone(),
+            batch_size=(*B, n),
+        )
+        obstacles = TensorDict(position=self.obstacle_position.clone(),
+                               radius=self.obstacle_radius.clone(), batch_size=(*B, m))
+        return TensorDict(
+            {GROUP: agents, "obstacles": obstacles,
+             "collision": (hit_agent | hit_obstacle | hit_wall).any(-1, keepdim=True),
+             "violating_pairs": pairs.unsqueeze(-1)},
+            batch_size=B, device=self.device,
+        )

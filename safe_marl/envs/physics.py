@@ -1,0 +1,80 @@
+"""Batched point-mass physics of the patrol arena (paper, Section IV, eqs. 12-13).
+
+Pure tensor functions, no TensorDict and no config: every shape is ``[*B, n, d]`` for agents,
+``[*B, m, d]`` for obstacles. A "gap" is the surface-to-surface distance.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def clip_to_norm(action: Tensor, a_max: float) -> Tensor:
+    """Scale every action radially onto the ball ``||a||_2 <= a_max`` (the paper's bound).
+
+    Actions inside the ball are returned unchanged; longer ones keep their direction.
+    """
+    norm = action.norm(dim=-1, keepdim=True)
+    return action * (a_max / norm.clamp_min(a_max))
+
+
+def double_integrator_step(
+    position: Tensor, velocity: Tensor, acceleration: Tensor, dt: float
+) -> tuple[Tensor, Tensor]:
+    """Exact zero-order-hold discretisation of ``p' = v, v' = a`` (eqs. 12-13).
+
+    ``p+ = p + v dt + a dt^2 / 2`` and ``v+ = v + a dt``: no Euler error.
+    """
+    return position + velocity * dt + 0.5 * acceleration * dt**2, velocity + acceleration * dt
+
+
+def wall_contact(
+    position: Tensor, velocity: Tensor, half_size: float, radius: float
+) -> tuple[Tensor, Tensor]:
+    """Rigid, inelastic square wall ``[-half_size, half_size]^d``.
+
+    A body whose surface would pass the wall is put back on it and loses the velocity component
+    that points out of the arena; a body inside the arena is untouched.
+    """
+    limit = half_size - radius
+    clamped = position.clamp(-limit, limit)
+    outward = ((position > limit) & (velocity > 0)) | ((position < -limit) & (velocity < 0))
+    return clamped, torch.where(outward, torch.zeros_like(velocity), velocity)
+
+
+def agent_agent_gaps(position: Tensor, radius: float) -> Tensor:
+    """Surface gaps between all agent pairs, ``[*B, n, n]``, with ``+inf`` on the diagonal."""
+    gaps = torch.cdist(position, position) - 2 * radius
+    eye = torch.eye(position.shape[-2], dtype=torch.bool, device=position.device)
+    return gaps.masked_fill(eye, float("inf"))
+
+
+def agent_obstacle_gaps(
+    position: Tensor, radius: float, obstacle_position: Tensor, obstacle_radius: Tensor
+) -> Tensor:
+    """Surface gaps from every agent to every circular obstacle, ``[*B, n, m]``."""
+    centre = torch.cdist(position, obstacle_position)
+    return centre - radius - obstacle_radius.unsqueeze(-2)
+
+
+def wall_gaps(position: Tensor, radius: float, half_size: float) -> Tensor:
+    """Surface gaps to the ``2 d`` walls, ``[*B, n, 2d]``: first the ``+x_i`` walls, then ``-x_i``."""
+    return torch.cat([half_size - position - radius, half_size + position - radius], dim=-1)
+
+
+def violations(
+    gap_agents: Tensor, gap_obstacles: Tensor, gap_walls: Tensor, d_s: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Safety violations (gap ``<= d_s``) of one step.
+
+    Returns per-agent flags ``(agent, obstacle, wall)``, each ``[*B, n]``, and the number of
+    violating pairs ``[*B]``: each unordered agent pair counts once (never an agent with itself),
+    each agent-obstacle and agent-wall pair once.
+    """
+    close_agents = gap_agents <= d_s
+    close_obstacles = gap_obstacles <= d_s
+    close_walls = gap_walls <= d_s
+    agent_pairs = torch.triu(close_agents, diagonal=1).sum((-1, -2))
+    pairs = agent_pairs + close_obstacles.sum((-1, -2)) + close_walls.sum((-1, -2))
+    return close_agents.any(-1), close_obstacles.any(-1), close_walls.any(-1), pairs
