@@ -160,7 +160,7 @@ class PatrolEnv(EnvBase):
         return out
 
     def _new_targets(self, mask: torch.Tensor, obstacles_p, obstacles_r) -> torch.Tensor:
-        """Current check-in point for Patrolman II, a fresh clear random waypoint for Patrolman I."""
+        """Current check-in point for Patrolman II, a fresh random waypoint for Patrolman I."""
         cfg = self.config
         count = int(mask.sum())
         waypoints = patrol_task.sample_clear_points(

@@ -73,7 +73,8 @@ def local_observation(
     obs_rel = obstacle_position.unsqueeze(-3) - position.unsqueeze(-2)
     obs_r = obstacle_radius.unsqueeze(-2).expand(obs_rel.shape[:-1]).unsqueeze(-1)
     seen_obstacles = (gap_obstacles <= sensing_radius).unsqueeze(-1).to(position.dtype)
-    obstacle_part = torch.cat([obs_rel * seen_obstacles, obs_r * seen_obstacles, seen_obstacles], -1)
+    obstacle_part = torch.cat([obs_rel, obs_r], -1) * seen_obstacles
+    obstacle_part = torch.cat([obstacle_part, seen_obstacles], -1)
 
     own = torch.cat(
         [position, velocity, target - position,

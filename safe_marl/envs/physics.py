@@ -59,7 +59,7 @@ def agent_obstacle_gaps(
 
 
 def wall_gaps(position: Tensor, radius: float, half_size: float) -> Tensor:
-    """Surface gaps to the ``2 d`` walls, ``[*B, n, 2d]``: first the ``+x_i`` walls, then ``-x_i``."""
+    """Surface gaps to the ``2 d`` walls, ``[*B, n, 2d]``: the ``+x_i`` walls, then ``-x_i``."""
     return torch.cat([half_size - position - radius, half_size + position - radius], dim=-1)
 
 
