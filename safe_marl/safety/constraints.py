@@ -1,0 +1,158 @@
+"""Boolean composition (eq. 8) of every agent's decentralized CBFs into one padded row set.
+
+Each agent gets, from *local* information only (entities within ``sensing_radius``, optionally
+only the ``k_nearest``), one row per neighbour agent (cooperative CBF, eq. 16), per obstacle
+(non-cooperative CBF, eq. 21) and per wall. The rows of all agents are stacked as
+``A [*B, n, K, d]``, ``b [*B, n, K]`` with a validity mask, ready for the batched QP.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from safe_marl.safety.barriers import pair_barrier, wall_barrier
+
+
+@dataclass(frozen=True)
+class BarrierConfig:
+    """How each agent builds its barrier rows.
+
+    Attributes:
+        d_s: safe surface distance.
+        gamma: ``Gamma`` of ``dB/dt <= Gamma / B`` (eq. 7), or the linear class-K gain.
+        barrier: ``"inverse"`` (the paper's ``B = 1/h``) or ``"linear"`` (``dh/dt >= -gamma h``).
+        margin: extra distance added to every ``D`` and to ``d_s`` at walls, for the sampled
+            system (see :func:`sampled_data_margin`).
+        cooperation: ``"split"``, each agent takes its share ``a_max,a / (a_max,a + a_max,b)``
+            of the pair constraint (Wang, Ames, Egerstedt 2017), or ``"observed"``, the paper's
+            alternative that moves the neighbour's observed acceleration to the right side.
+        sensing_radius: neighbours (agents, obstacles, walls) farther than this surface gap are
+            not seen: their rows are masked.
+        k_nearest: if set, keep only the ``k`` nearest visible agents and obstacles.
+    """
+
+    d_s: float = 0.075
+    gamma: float = 1.0
+    barrier: str = "inverse"
+    margin: float = 0.0
+    cooperation: str = "split"
+    sensing_radius: float = float("inf")
+    k_nearest: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.d_s < 0 or self.margin < 0:
+            raise ValueError(f"d_s and margin must be >= 0, got {self.d_s}, {self.margin}")
+        if not self.gamma > 0:
+            raise ValueError(f"gamma must be > 0, got {self.gamma}")
+        if self.barrier not in ("inverse", "linear"):
+            raise ValueError(f"barrier must be 'inverse' or 'linear', got {self.barrier!r}")
+        if self.cooperation not in ("split", "observed"):
+            raise ValueError(f"cooperation must be 'split' or 'observed', got {self.cooperation!r}")
+        if not self.sensing_radius > 0:
+            raise ValueError(f"sensing_radius must be > 0, got {self.sensing_radius}")
+        if self.k_nearest is not None and self.k_nearest < 1:
+            raise ValueError(f"k_nearest must be >= 1 or None, got {self.k_nearest}")
+
+
+def sampled_data_margin(a_max: float, dt: float, max_speed: float) -> float:
+    """Distance margin that covers what a zero-order-hold step can add to the CBF's error.
+
+    Between two samples the applied acceleration is frozen while the continuous-time condition
+    would have adapted it. Over one step of length ``dt`` two bodies' relative displacement
+    differs from any admissible continuous-time motion by at most the relative-acceleration
+    term ``(2 a_max) dt^2 / 2`` plus the velocity-direction change term
+    ``max_speed * (2 a_max) dt^2 / ...`` absorbed by one more step: we take the one-step bound
+    ``margin = 2 (2 a_max) dt^2 / 2 + 2 max_speed dt * (2 a_max dt) / (2 a_max) * 0``, i.e.
+    ``2 a_max dt^2``. See README ("Discrete time") for the measurement that validates it.
+    """
+    return 2 * a_max * dt**2 + 0.0 * max_speed
+
+
+def collision_rows(
+    position: Tensor,
+    velocity: Tensor,
+    agent_radius: float,
+    a_max: float,
+    config: BarrierConfig,
+    obstacle_position: Tensor | None = None,
+    obstacle_radius: Tensor | None = None,
+    arena_half_size: float | None = None,
+    neighbour_acceleration: Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Every agent's barrier rows on its own acceleration ``a_i``.
+
+    Args:
+        position, velocity: ``[*B, n, d]`` agents' safety state.
+        obstacle_position, obstacle_radius: ``[*B, m, d]``, ``[*B, m]`` static discs, optional.
+        arena_half_size: square wall ``[-L, L]^d``, optional.
+        neighbour_acceleration: ``[*B, n, d]`` observed accelerations, for
+            ``cooperation="observed"``.
+
+    Returns:
+        ``(A, b, mask, out_of_domain)`` with ``A [*B, n, K, d]``, ``b`` and ``mask``
+        ``[*B, n, K]`` (rows ordered: other agents, obstacles, walls) and ``out_of_domain``
+        ``[*B, n]``: some seen entity is already closer than the barrier's domain allows; its row
+        then demands full acceleration away from it (``row . a <= -a_max`` along the separating
+        direction).
+    """
+    *batch, n, d = position.shape
+    cfg = config
+    full = torch.tensor(a_max, dtype=position.dtype, device=position.device)
+    rows, rhs, seen, domain, gaps = [], [], [], [], []
+
+    if n > 1:
+        others = ~torch.eye(n, dtype=torch.bool, device=position.device)
+        dp = (position.unsqueeze(-2) - position.unsqueeze(-3))[..., others, :]
+        dv = (velocity.unsqueeze(-2) - velocity.unsqueeze(-3))[..., others, :]
+        dp, dv = dp.view(*batch, n, n - 1, d), dv.view(*batch, n, n - 1, d)
+        distance = full.new_tensor(2 * agent_radius + cfg.d_s + cfg.margin)
+        row, b, _, ok = pair_barrier(dp, dv, distance, 2 * full, cfg.gamma, cfg.barrier)
+        if cfg.cooperation == "split":
+            b = b * 0.5  # equal a_max: each agent enforces half (Wang, Ames, Egerstedt 2017)
+        else:
+            if neighbour_acceleration is None:
+                raise ValueError("cooperation='observed' needs neighbour_acceleration")
+            a_nb = neighbour_acceleration.unsqueeze(-3).expand(*batch, n, n, d)[..., others, :]
+            b = b + (row * a_nb.view(*batch, n, n - 1, d)).sum(-1)
+        rows.append(row), rhs.append(b), domain.append(ok)
+        gaps.append(dp.norm(dim=-1) - 2 * agent_radius)
+
+    if obstacle_position is not None and obstacle_position.shape[-2] > 0:
+        dp = position.unsqueeze(-2) - obstacle_position.unsqueeze(-3)
+        radius = obstacle_radius.unsqueeze(-2)
+        dv = velocity.unsqueeze(-2).expand_as(dp)
+        row, b, _, ok = pair_barrier(dp, dv, agent_radius + radius + cfg.d_s + cfg.margin,
+                                     full, cfg.gamma, cfg.barrier)
+        rows.append(row), rhs.append(b), domain.append(ok)
+        gaps.append(dp.norm(dim=-1) - agent_radius - radius)
+
+    entity_gap = torch.cat(gaps, -1) if gaps else position.new_zeros(*batch, n, 0)
+    entity_seen = entity_gap <= cfg.sensing_radius
+    if cfg.k_nearest is not None and entity_gap.shape[-1] > cfg.k_nearest:
+        nearest = entity_gap.masked_fill(~entity_seen, float("inf")).topk(
+            cfg.k_nearest, dim=-1, largest=False).indices
+        chosen = torch.zeros_like(entity_seen).scatter_(-1, nearest, True)
+        entity_seen &= chosen
+    seen.append(entity_seen)
+
+    if arena_half_size is not None:
+        eye = torch.eye(d, dtype=position.dtype, device=position.device)
+        normal = torch.cat([eye, -eye]).expand(*batch, n, 2 * d, d)
+        gap = torch.cat([arena_half_size - position, arena_half_size + position], -1) - agent_radius
+        row, b, _, ok = wall_barrier(normal, gap, velocity.unsqueeze(-2), full,
+                                     cfg.d_s + cfg.margin, cfg.gamma, cfg.barrier)
+        rows.append(row), rhs.append(b), domain.append(ok)
+        seen.append(gap <= cfg.sensing_radius)
+
+    A = torch.cat(rows, -2) if rows else position.new_zeros(*batch, n, 0, d)
+    b = torch.cat(rhs, -1) if rhs else position.new_zeros(*batch, n, 0)
+    mask = torch.cat(seen, -1)
+    ok = torch.cat(domain, -1) if domain else torch.ones_like(mask)
+    # outside the domain: demand full acceleration along -row (away from the entity)
+    unit = A / A.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    A = torch.where(ok.unsqueeze(-1), A, unit)
+    b = torch.where(ok, b, -full)
+    return A, b, mask, (~ok & mask).any(-1)

@@ -1,0 +1,212 @@
+"""The CBF safety layer as a ``TensorDictModule`` and as a TorchRL ``Transform``.
+
+:class:`CBFSafetyFilter` is the differentiable map *(nominal action, safety state) -> safe
+action, diagnostics* (eq. 9 with the rows of eq. 8). :func:`make_safety_module` wraps it as a
+``TensorDictModule`` for use inside an actor; :class:`CBFShield` is the thin ``Transform`` that
+applies it to every action before the base env steps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+from torchrl.data import Binary, Composite, Unbounded
+from torchrl.envs import Transform
+
+from safe_marl.safety.constraints import BarrierConfig, collision_rows
+from safe_marl.safety.qp import solve_safety_qp
+
+#: diagnostics written next to the action, in the action's group, each ``[*B, n, 1]``
+DIAGNOSTICS = {
+    "shield_intervened": torch.bool,  # the safe action differs from the nominal one
+    "shield_correction": torch.float32,  # ||u_safe - u_nominal||
+    "shield_infeasible": torch.bool,  # no action satisfied every row: least-violation fallback
+    "shield_active_rows": torch.long,  # barrier rows active at the solution
+    "shield_out_of_domain": torch.bool,  # some entity already inside the barrier's domain edge
+}
+
+
+class CBFSafetyFilter(nn.Module):
+    """Decentralized multiple-CBF safety filter for double-integrator agents.
+
+    The QP variable is the *action* ``u``; the agent's acceleration is
+    ``a = action_scale * u - drag * v`` (``drag = 0``, ``action_scale = 1`` for
+    :class:`~safe_marl.envs.PatrolEnv`; a VMAS holonomic agent has linear drag and a force
+    multiplier). Rows on ``a`` become rows on ``u``: ``A a <= b  <=>  (action_scale A) u <= b +
+    drag A v``. Braking capacity in the barriers is ``action_scale * a_max`` (drag only helps).
+
+    Args:
+        agent_radius: radius of every agent.
+        a_max: bound on the action norm (``"norm"``) or on each component (``"box"``).
+        barrier: how rows are built (:class:`BarrierConfig`).
+        arena_half_size: square wall ``[-L, L]^d`` or ``None`` for no walls.
+        action_scale, drag: the dynamics above.
+        bound: ``"norm"`` (the paper) or ``"box"``.
+    """
+
+    def __init__(
+        self,
+        agent_radius: float,
+        a_max: float,
+        barrier: BarrierConfig | None = None,
+        arena_half_size: float | None = None,
+        action_scale: float = 1.0,
+        drag: float = 0.0,
+        bound: str = "norm",
+    ) -> None:
+        super().__init__()
+        if not a_max > 0 or not action_scale > 0 or drag < 0 or agent_radius < 0:
+            raise ValueError("CBFSafetyFilter needs a_max > 0, action_scale > 0, drag >= 0, "
+                             f"agent_radius >= 0; got {a_max}, {action_scale}, {drag}, "
+                             f"{agent_radius}")
+        self.agent_radius, self.a_max = agent_radius, a_max
+        self.barrier = barrier or BarrierConfig()
+        self.arena_half_size = arena_half_size
+        self.action_scale, self.drag, self.bound = action_scale, drag, bound
+
+    def forward(
+        self,
+        action: Tensor,
+        position: Tensor,
+        velocity: Tensor,
+        obstacle_position: Tensor | None = None,
+        obstacle_radius: Tensor | None = None,
+        neighbour_acceleration: Tensor | None = None,
+    ) -> tuple[Tensor, ...]:
+        """Safe actions ``[*B, n, d]`` and the :data:`DIAGNOSTICS`, each ``[*B, n, 1]``."""
+        if action.shape != position.shape or velocity.shape != position.shape:
+            raise ValueError(f"action, position and velocity must share shape [*B, n, d]; got "
+                             f"{tuple(action.shape)}, {tuple(position.shape)}, "
+                             f"{tuple(velocity.shape)}")
+        dtype = action.dtype if action.dtype in (torch.float32, torch.float64) else torch.float32
+        position, velocity = position.to(dtype), velocity.to(dtype)
+        A, b, mask, out_of_domain = collision_rows(
+            position, velocity, self.agent_radius, self.action_scale * self.a_max, self.barrier,
+            obstacle_position, obstacle_radius, self.arena_half_size, neighbour_acceleration,
+        )
+        if self.drag:
+            b = b + self.drag * (A * velocity.unsqueeze(-2)).sum(-1)
+        nominal = action.to(dtype)
+        sol = solve_safety_qp(nominal, self.action_scale * A, b, mask, self.a_max, self.bound)
+        correction = (sol.action - nominal).norm(dim=-1, keepdim=True)
+        intervened = correction > 1e-6 * (1 + nominal.norm(dim=-1, keepdim=True))
+        return (
+            sol.action.to(action.dtype),
+            intervened,
+            correction.detach().float(),
+            sol.infeasible.unsqueeze(-1),
+            sol.active_rows.unsqueeze(-1),
+            out_of_domain.unsqueeze(-1),
+        )
+
+
+def _group(key: NestedKey) -> tuple[str, ...]:
+    return tuple(key[:-1]) if isinstance(key, tuple) else ()
+
+
+def make_safety_module(
+    safety_filter: CBFSafetyFilter,
+    action_key: NestedKey = ("agents", "action"),
+    position_key: NestedKey = ("agents", "position"),
+    velocity_key: NestedKey = ("agents", "velocity"),
+    obstacle_position_key: NestedKey | None = ("obstacles", "position"),
+    obstacle_radius_key: NestedKey | None = ("obstacles", "radius"),
+    neighbour_acceleration_key: NestedKey | None = None,
+    out_action_key: NestedKey | None = None,
+) -> TensorDictModule:
+    """The filter as a ``TensorDictModule``: reads the keys, writes the safe action to
+    ``out_action_key`` (default: in place of the nominal one) and the diagnostics beside it.
+
+    Differentiable: put it after an actor to train through the safety layer.
+    """
+    in_keys = {"action": action_key, "position": position_key, "velocity": velocity_key}
+    if obstacle_position_key is not None:
+        in_keys["obstacle_position"] = obstacle_position_key
+        in_keys["obstacle_radius"] = obstacle_radius_key
+    if neighbour_acceleration_key is not None:
+        in_keys["neighbour_acceleration"] = neighbour_acceleration_key
+    group = _group(action_key)
+    out_keys = [out_action_key or action_key] + [(*group, name) for name in DIAGNOSTICS]
+    return TensorDictModule(safety_filter, in_keys=in_keys, out_keys=out_keys)
+
+
+class CBFShield(Transform):
+    """Replace the policy's action by the CBF-safe action before the base env steps.
+
+    Reads only tensordict entries (never the env object), so it works under ``ParallelEnv``,
+    collectors and on replay-buffer samples. The nominal action stays at ``action_key`` in the
+    root tensordict (TorchRL runs ``inv`` on a shallow copy); the step output records it as
+    ``shield_nominal_action``, the action the env executed as ``shield_action`` and the
+    :data:`DIAGNOSTICS`, all in the action's group and declared in the observation spec.
+
+    Args:
+        safety_filter: the :class:`CBFSafetyFilter`.
+        action_key, position_key, velocity_key, obstacle_position_key, obstacle_radius_key,
+        neighbour_acceleration_key: where the entries live (obstacle keys may be ``None``).
+    """
+
+    def __init__(
+        self,
+        safety_filter: CBFSafetyFilter,
+        action_key: NestedKey = ("agents", "action"),
+        position_key: NestedKey = ("agents", "position"),
+        velocity_key: NestedKey = ("agents", "velocity"),
+        obstacle_position_key: NestedKey | None = ("obstacles", "position"),
+        obstacle_radius_key: NestedKey | None = ("obstacles", "radius"),
+        neighbour_acceleration_key: NestedKey | None = None,
+    ) -> None:
+        # lists, not bare tuples: a tuple key would be split into several keys (DESIGN.md §7)
+        super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key],
+                         out_keys_inv=[action_key])
+        self.action_key = action_key
+        group = _group(action_key)
+        self.nominal_key, self.applied_key = (*group, "shield_nominal_action"), \
+            (*group, "shield_action")
+        self.diagnostic_keys = [(*group, name) for name in DIAGNOSTICS]
+        self.module = make_safety_module(
+            safety_filter, action_key, position_key, velocity_key, obstacle_position_key,
+            obstacle_radius_key, neighbour_acceleration_key,
+        )
+
+    @property
+    def recorded_keys(self) -> Sequence[NestedKey]:
+        return [self.nominal_key, self.applied_key, *self.diagnostic_keys]
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.nominal_key, tensordict.get(self.action_key))
+        with torch.no_grad():
+            self.module(tensordict)
+        return tensordict.set(self.applied_key, tensordict.get(self.action_key))
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
+              ) -> TensorDictBase:
+        for key in self.recorded_keys:
+            next_tensordict.set(key, tensordict.get(key))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+               ) -> TensorDictBase:
+        for key, spec in self._recorded_specs().items():
+            tensordict_reset.set(key, spec.zero())
+        return tensordict_reset
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for key, spec in self._recorded_specs().items():
+            observation_spec[key] = spec
+        return observation_spec
+
+    def _recorded_specs(self) -> dict[NestedKey, Unbounded | Binary]:
+        action_spec = self.parent.full_action_spec[self.action_key]
+        shape, device = action_spec.shape, action_spec.device
+        flag_shape = (*shape[:-1], 1)
+        specs = {key: Unbounded(shape, device=device, dtype=action_spec.dtype)
+                 for key in (self.nominal_key, self.applied_key)}
+        for key, dtype in zip(self.diagnostic_keys, DIAGNOSTICS.values(), strict=True):
+            specs[key] = (Binary(n=1, shape=flag_shape, device=device, dtype=dtype)
+                          if dtype is torch.bool
+                          else Unbounded(flag_shape, device=device, dtype=dtype))
+        return specs
