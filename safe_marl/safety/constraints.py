@@ -24,8 +24,13 @@ class BarrierConfig:
         d_s: safe surface distance.
         gamma: ``Gamma`` of ``dB/dt <= Gamma / B`` (eq. 7), or the linear class-K gain.
         barrier: ``"inverse"`` (the paper's ``B = 1/h``) or ``"linear"`` (``dh/dt >= -gamma h``).
-        margin: extra distance added to every ``D`` and to ``d_s`` at walls, for the sampled
-            system (see :func:`sampled_data_margin`).
+        margin: extra distance added to every ``D`` and to ``d_s`` at walls: the sampled
+            (zero-order-hold) system can overshoot the continuous-time guarantee (README,
+            "Discrete time").
+        braking_fraction: share ``kappa`` of the acceleration bound each barrier may count on
+            for braking (``A_br = kappa a_max``). With ``kappa < 1`` an agent keeps authority to
+            satisfy several barriers that become critical together (an obstacle and a
+            neighbour, a corner), which is what makes the composed QP infeasible otherwise.
         cooperation: ``"split"``, each agent takes its share ``a_max,a / (a_max,a + a_max,b)``
             of the pair constraint (Wang, Ames, Egerstedt 2017), or ``"observed"``, the paper's
             alternative that moves the neighbour's observed acceleration to the right side.
@@ -37,7 +42,8 @@ class BarrierConfig:
     d_s: float = 0.075
     gamma: float = 1.0
     barrier: str = "inverse"
-    margin: float = 0.0
+    margin: float = 0.02  # sampled_data_margin(a_max=1, dt=0.1): PatrolEnv's defaults
+    braking_fraction: float = 0.5
     cooperation: str = "split"
     sensing_radius: float = float("inf")
     k_nearest: int | None = None
@@ -45,6 +51,8 @@ class BarrierConfig:
     def __post_init__(self) -> None:
         if self.d_s < 0 or self.margin < 0:
             raise ValueError(f"d_s and margin must be >= 0, got {self.d_s}, {self.margin}")
+        if not 0 < self.braking_fraction <= 1:
+            raise ValueError(f"braking_fraction must be in (0, 1], got {self.braking_fraction}")
         if not self.gamma > 0:
             raise ValueError(f"gamma must be > 0, got {self.gamma}")
         if self.barrier not in ("inverse", "linear"):
@@ -57,18 +65,18 @@ class BarrierConfig:
             raise ValueError(f"k_nearest must be >= 1 or None, got {self.k_nearest}")
 
 
-def sampled_data_margin(a_max: float, dt: float, max_speed: float) -> float:
-    """Distance margin that covers what a zero-order-hold step can add to the CBF's error.
+def sampled_data_margin(a_max: float, dt: float) -> float:
+    """Distance margin for the zero-order-hold system: the one-step displacement bound.
 
-    Between two samples the applied acceleration is frozen while the continuous-time condition
-    would have adapted it. Over one step of length ``dt`` two bodies' relative displacement
-    differs from any admissible continuous-time motion by at most the relative-acceleration
-    term ``(2 a_max) dt^2 / 2`` plus the velocity-direction change term
-    ``max_speed * (2 a_max) dt^2 / ...`` absorbed by one more step: we take the one-step bound
-    ``margin = 2 (2 a_max) dt^2 / 2 + 2 max_speed dt * (2 a_max dt) / (2 a_max) * 0``, i.e.
-    ``2 a_max dt^2``. See README ("Discrete time") for the measurement that validates it.
+    Within one step the applied acceleration is frozen while the continuous-time CBF controller
+    would keep adapting it. Both accelerations are admissible, so for a pair of agents they
+    differ by at most ``2 A_rel`` with ``A_rel = 2 a_max``, and the relative positions reached
+    after ``dt`` differ by at most ``(2 A_rel) dt^2 / 2 = 2 a_max dt^2`` (obstacles and walls:
+    half of that). Enlarging every required distance by this much keeps the sampled system's
+    one-step excursion outside the continuous-time safe set away from ``d_s``; the adversarial
+    measurement in ``python -m safe_marl.stress`` checks it (README, "Discrete time").
     """
-    return 2 * a_max * dt**2 + 0.0 * max_speed
+    return 2 * a_max * dt**2
 
 
 def collision_rows(
@@ -101,6 +109,7 @@ def collision_rows(
     *batch, n, d = position.shape
     cfg = config
     full = torch.tensor(a_max, dtype=position.dtype, device=position.device)
+    braking = cfg.braking_fraction * full
     rows, rhs, seen, domain, gaps = [], [], [], [], []
 
     if n > 1:
@@ -109,7 +118,7 @@ def collision_rows(
         dv = (velocity.unsqueeze(-2) - velocity.unsqueeze(-3))[..., others, :]
         dp, dv = dp.view(*batch, n, n - 1, d), dv.view(*batch, n, n - 1, d)
         distance = full.new_tensor(2 * agent_radius + cfg.d_s + cfg.margin)
-        row, b, _, ok = pair_barrier(dp, dv, distance, 2 * full, cfg.gamma, cfg.barrier)
+        row, b, _, ok = pair_barrier(dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier)
         if cfg.cooperation == "split":
             b = b * 0.5  # equal a_max: each agent enforces half (Wang, Ames, Egerstedt 2017)
         else:
@@ -125,7 +134,7 @@ def collision_rows(
         radius = obstacle_radius.unsqueeze(-2)
         dv = velocity.unsqueeze(-2).expand_as(dp)
         row, b, _, ok = pair_barrier(dp, dv, agent_radius + radius + cfg.d_s + cfg.margin,
-                                     full, cfg.gamma, cfg.barrier)
+                                     braking, cfg.gamma, cfg.barrier)
         rows.append(row), rhs.append(b), domain.append(ok)
         gaps.append(dp.norm(dim=-1) - agent_radius - radius)
 
@@ -142,7 +151,7 @@ def collision_rows(
         eye = torch.eye(d, dtype=position.dtype, device=position.device)
         normal = torch.cat([eye, -eye]).expand(*batch, n, 2 * d, d)
         gap = torch.cat([arena_half_size - position, arena_half_size + position], -1) - agent_radius
-        row, b, _, ok = wall_barrier(normal, gap, velocity.unsqueeze(-2), full,
+        row, b, _, ok = wall_barrier(normal, gap, velocity.unsqueeze(-2), braking,
                                      cfg.d_s + cfg.margin, cfg.gamma, cfg.barrier)
         rows.append(row), rhs.append(b), domain.append(ok)
         seen.append(gap <= cfg.sensing_radius)

@@ -62,27 +62,33 @@ def _active_sets(k: int, d: int, with_norm: bool) -> tuple[Tensor, Tensor]:
     return torch.tensor(rows, dtype=torch.long), torch.tensor(norm)
 
 
-def _solve_gram(gram: Tensor, rhs: Tensor) -> tuple[Tensor, Tensor]:
-    """``gram^{-1} rhs`` for symmetric ``gram`` ``[..., d, d]``, ``rhs`` ``[..., r, d]``; d = 2, 3.
+# Internally vectors are *component-first*, ``[d, ...]``, and row sets ``[slot, d, ...]``: every
+# operation is then elementwise on large contiguous blocks, which is several times faster on CPU
+# than tiny trailing dimensions (batched matmul of 2 x 2 matrices is dominated by overhead).
 
-    Closed-form adjugate in elementwise arithmetic: ``torch.linalg`` and batched matmul loop over
-    tiny matrices far slower than this. Returns the solutions ``[..., r, d]`` and ``det(gram)``.
-    """
-    d = gram.shape[-1]
+
+def _dot(x: Tensor, y: Tensor) -> Tensor:
+    """Inner product over the leading (component) dimension."""
+    return (x * y).sum(0)
+
+
+def _gram_adjugate(g: Tensor) -> tuple[Tensor, Tensor]:
+    """Adjugate ``[d, d, ...]`` and determinant of symmetric ``g`` ``[d, d, ...]``, d = 2, 3."""
+    d = g.shape[0]
     if d == 2:
-        g00, g01, g11 = gram[..., 0, 0], gram[..., 0, 1], gram[..., 1, 1]
-        det = g00 * g11 - g01 * g01
-        adj = torch.stack([torch.stack([g11, -g01], -1), torch.stack([-g01, g00], -1)], -2)
-    elif d == 3:
-        r0, r1, r2 = gram[..., 0, :], gram[..., 1, :], gram[..., 2, :]
-        adj = torch.stack([torch.linalg.cross(r1, r2), torch.linalg.cross(r2, r0),
-                           torch.linalg.cross(r0, r1)], -2)  # symmetric: rows = cofactors
-        det = (r0 * adj[..., 0, :]).sum(-1)
-    else:
-        raise ValueError(f"the exact safety QP supports action dimension 2 or 3, got {d}")
-    safe_det = torch.where(det.abs() > 0, det, torch.ones_like(det))
-    solution = (adj.unsqueeze(-3) * rhs.unsqueeze(-2)).sum(-1) / safe_det[..., None, None]
-    return solution, det
+        adj = torch.stack([torch.stack([g[1, 1], -g[0, 1]]), torch.stack([-g[1, 0], g[0, 0]])])
+        return adj, g[0, 0] * g[1, 1] - g[0, 1] * g[1, 0]
+    if d == 3:
+        c00 = g[1, 1] * g[2, 2] - g[1, 2] * g[2, 1]
+        c01 = g[1, 2] * g[2, 0] - g[1, 0] * g[2, 2]
+        c02 = g[1, 0] * g[2, 1] - g[1, 1] * g[2, 0]
+        c11 = g[0, 0] * g[2, 2] - g[0, 2] * g[2, 0]
+        c12 = g[0, 2] * g[1, 0] - g[0, 0] * g[1, 2]
+        c22 = g[0, 0] * g[1, 1] - g[0, 1] * g[1, 0]
+        adj = torch.stack([torch.stack([c00, c01, c02]), torch.stack([c01, c11, c12]),
+                           torch.stack([c02, c12, c22])])
+        return adj, g[0, 0] * c00 + g[0, 1] * c01 + g[0, 2] * c02
+    raise ValueError(f"the exact safety QP supports action dimension 2 or 3, got {d}")
 
 
 def _candidates(
@@ -90,51 +96,71 @@ def _candidates(
 ) -> tuple[Tensor, Tensor]:
     """Closed-form candidate of each active set (module docstring) and whether it exists.
 
-    ``A_S`` ``[..., d, d]`` (padded slots are zero rows, flagged by ``pad`` ``[..., d]``),
-    ``b_S`` ``[..., d]``, ``on_sphere`` ``[...]``, ``radius`` broadcastable to ``[...]``.
+    ``u_hat`` ``[d, ...]``; ``A_S`` ``[d_slots, d, ...]`` with padded slots zero and flagged by
+    ``pad`` ``[d_slots, ...]``; ``b_S`` ``[d_slots, ...]``; ``on_sphere``, ``radius`` ``[...]``
+    (broadcastable). Returns ``u`` ``[d, ...]`` and ``exists`` ``[...]``.
     """
     eps = _MIN_DET[u_hat.dtype]
-    gram = (A_S.unsqueeze(-2) * A_S.unsqueeze(-3)).sum(-1) + torch.diag_embed(pad.to(A_S.dtype))
-    residual = (A_S * u_hat.unsqueeze(-2)).sum(-1) - b_S
-    both, det = _solve_gram(gram, torch.stack([residual, b_S], -2))
-    lam, nu = both[..., 0, :], both[..., 1, :]
-    q = u_hat - (A_S * lam.unsqueeze(-1)).sum(-2)
-    c = (A_S * nu.unsqueeze(-1)).sum(-2)
-    rho2 = radius**2 - (c * c).sum(-1)
+    d = A_S.shape[0]
+    eye = torch.eye(d, dtype=A_S.dtype, device=A_S.device).view(d, d, *[1] * (A_S.dim() - 2))
+    gram = (A_S.unsqueeze(1) * A_S.unsqueeze(0)).sum(2) + eye * pad.unsqueeze(0)
+    adj, det = _gram_adjugate(gram)
+    safe_det = torch.where(det.abs() > 0, det, torch.ones_like(det))
+    residual = (A_S * u_hat.unsqueeze(0)).sum(1) - b_S
+    lam = (adj * residual.unsqueeze(0)).sum(1) / safe_det
+    nu = (adj * b_S.unsqueeze(0)).sum(1) / safe_det
+    q = u_hat - (A_S * lam.unsqueeze(1)).sum(0)
+    c = (A_S * nu.unsqueeze(1)).sum(0)
+    rho2 = radius**2 - _dot(c, c)
     w = q - c
-    w_norm = w.norm(dim=-1)
-    # double-where: the sphere formula only sees safe inputs, so no NaN/inf leaks into gradients
-    use = on_sphere & (rho2 > 0) & (w_norm > eps)
-    rho_safe = torch.where(use, rho2, torch.ones_like(rho2)).sqrt()
-    w_norm_safe = torch.where(use, w_norm, torch.ones_like(w_norm))
-    sphere_point = c + (rho_safe / w_norm_safe).unsqueeze(-1) * w
-    u = torch.where(use.unsqueeze(-1), sphere_point, q)
+    w2 = _dot(w, w)
+    # double-where: square roots only see safe inputs, so no NaN/inf leaks into gradients
+    use = on_sphere & (rho2 > 0) & (w2 > eps**2)
+    rho = torch.where(use, rho2, torch.ones_like(rho2)).sqrt()
+    w_norm = torch.where(use, w2, torch.ones_like(w2)).sqrt()
+    u = torch.where(use, c + (rho / w_norm) * w, q)
     exists = (det > eps) & (~on_sphere | (rho2 >= 0))
     return u, exists
 
 
+def _tolerance(u_hat: Tensor, radius: Tensor) -> Tensor:
+    finite_r = torch.where(torch.isinf(radius), 0, radius)
+    return _TOL[u_hat.dtype] * (1 + u_hat.norm(dim=-1) + finite_r)
+
+
+def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor) -> Tensor:
+    """``u`` ``[N, d]`` satisfies every row of ``A`` ``[N, k, d]`` and the norm bound."""
+    rows_ok = ((A * u.unsqueeze(-2)).sum(-1) <= b + tol.unsqueeze(-1)).all(-1)
+    return rows_ok & (u.norm(dim=-1) <= radius + tol)
+
+
 def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, with_norm: bool):
-    """Index of the nearest feasible candidate per instance (no autograd) and whether one exists.
+    """Nearest feasible candidate's active set per instance (call without autograd).
 
     ``u_hat`` ``[N, d]``, ``A`` ``[N, k, d]`` unit rows (ignored rows are ``0 u <= 1``),
-    ``b`` ``[N, k]``, ``radius`` ``[N]``.
+    ``b`` ``[N, k]``, ``radius`` ``[N]``. Returns row indices ``[N, d]`` (``k`` = padding), the
+    norm-bound flag ``[N]`` and whether a feasible candidate exists ``[N]``.
     """
     N, k, d = A.shape
-    sets, norm_flag = _active_sets(k, d, with_norm)
-    sets, norm_flag = sets.to(A.device), norm_flag.to(A.device)
-    A_ext = torch.cat([A, A.new_zeros(N, 1, d)], 1)
+    sets, norm_flag = (x.to(A.device) for x in _active_sets(k, d, with_norm))
+    A_ext = torch.cat([A, A.new_zeros(N, 1, d)], 1).permute(2, 0, 1)  # [d, N, k + 1]
     b_ext = torch.cat([b, b.new_zeros(N, 1)], 1)
     u, exists = _candidates(
-        u_hat.unsqueeze(1).expand(N, len(sets), d),
-        A_ext[:, sets], b_ext[:, sets], sets == k, norm_flag.expand(N, -1),
+        u_hat.T.unsqueeze(-1),
+        A_ext[:, :, sets].permute(3, 0, 1, 2).contiguous(),  # [slot, d, N, C]
+        b_ext[:, sets].permute(2, 0, 1),  # [slot, N, C]
+        (sets == k).T.unsqueeze(1),  # [slot, 1, C]
+        norm_flag,
         radius.unsqueeze(-1),
     )
-    finite_r = torch.where(torch.isinf(radius), 0, radius).unsqueeze(-1)
-    tol = _TOL[u_hat.dtype] * (1 + u_hat.norm(dim=-1, keepdim=True) + finite_r)
-    row_ok = ((u @ A.transpose(-1, -2)) - b.unsqueeze(1) <= tol.unsqueeze(-1)).all(-1)
-    norm_ok = u.norm(dim=-1) <= radius.unsqueeze(-1) + tol
-    dist = (u - u_hat.unsqueeze(1)).square().sum(-1)
-    dist = torch.where(exists & row_ok & norm_ok, dist, torch.full_like(dist, float("inf")))
+    tol = _tolerance(u_hat, radius).unsqueeze(-1)
+    rows_ok = torch.ones_like(exists)
+    for j in range(k):  # one row at a time keeps every tensor [N, C]
+        value = sum(u[i] * A[:, j, i].unsqueeze(-1) for i in range(d))
+        rows_ok &= value <= b[:, j].unsqueeze(-1) + tol
+    norm_ok = _dot(u, u) <= (radius.unsqueeze(-1) + tol) ** 2
+    dist = _dot(u - u_hat.T.unsqueeze(-1), u - u_hat.T.unsqueeze(-1))
+    dist = torch.where(exists & rows_ok & norm_ok, dist, torch.full_like(dist, float("inf")))
     best = dist.argmin(-1)
     return sets[best], norm_flag[best], torch.isfinite(dist.gather(1, best[:, None])).squeeze(1)
 
@@ -144,7 +170,7 @@ def _least_violation(A: Tensor, b: Tensor, radius: Tensor, with_norm: bool) -> T
     hi = (-b).amax(-1).clamp_min(0) * (1 + 1e-6) + 1e-12  # u = 0 is feasible at t = hi
     lo = torch.zeros_like(hi)
     zero = torch.zeros(A.shape[0], A.shape[-1], dtype=A.dtype, device=A.device)
-    for _ in range(60 if A.dtype == torch.float64 else 30):
+    for _ in range(40 if A.dtype == torch.float64 else 24):
         mid = (lo + hi) / 2
         ok = _search(zero, A, b + mid.unsqueeze(-1), radius, with_norm)[2]
         hi, lo = torch.where(ok, mid, hi), torch.where(ok, lo, mid)
@@ -202,39 +228,37 @@ def solve_safety_qp(
         b = torch.cat([b, radius.unsqueeze(-1).expand(*batch, 2 * d)], -1)
         radius = torch.full_like(radius, float("inf"))
 
-    flat = u_hat.reshape(-1, d), A.reshape(-1, A.shape[-2], d), b.reshape(-1, A.shape[-2])
-    flat_r = radius.reshape(-1)
-    step = max(1, chunk_size // len(_active_sets(A.shape[-2], d, with_norm)[0]))
+    u_flat, A_flat = u_hat.reshape(-1, d), A.reshape(-1, A.shape[-2], d)
+    b_flat, r_flat = b.reshape(-1, A.shape[-2]), radius.reshape(-1)
+    N, k = A_flat.shape[:2]
+    sets = torch.full((N, d), k, dtype=torch.long, device=A.device)  # default: no active row
+    on_sphere = torch.zeros(N, dtype=torch.bool, device=A.device)
+    found = torch.ones(N, dtype=torch.bool, device=A.device)
+    relax = torch.zeros_like(r_flat)
     with torch.no_grad():
-        parts = [_search(*(x[i:i + step].detach() for x in (*flat, flat_r)), with_norm)
-                 for i in range(0, flat_r.shape[0], step)] or [_search(*flat, flat_r, with_norm)]
-    sets, on_sphere, found = (torch.cat(p) for p in zip(*parts, strict=True))
-
-    relax = torch.zeros_like(flat_r)
-    if not found.all():
+        u0, A0, b0, r0 = (x.detach() for x in (u_flat, A_flat, b_flat, r_flat))
+        # minimal interference: a nominal action that satisfies everything is returned as is
+        todo = (~_is_feasible(u0, A0, b0, r0, _tolerance(u0, r0))).nonzero().squeeze(-1)
+        step = max(1, chunk_size // len(_active_sets(k, d, with_norm)[0]))
+        for chunk in todo.split(step):
+            sets[chunk], on_sphere[chunk], found[chunk] = _search(
+                u0[chunk], A0[chunk], b0[chunk], r0[chunk], with_norm)
         bad = (~found).nonzero().squeeze(-1)
-        with torch.no_grad():
-            t = _least_violation(flat[1][bad].detach(), flat[2][bad].detach(),
-                                 flat_r[bad].detach(), with_norm)
-            relax[bad] = t
-            relaxed = flat[2][bad].detach() + t.unsqueeze(-1)
-            s, o, _ = _search(flat[0][bad].detach(), flat[1][bad].detach(), relaxed,
-                              flat_r[bad].detach(), with_norm)
-        sets, on_sphere = sets.clone(), on_sphere.clone()
-        sets[bad], on_sphere[bad] = s, o
+        if len(bad):
+            relax[bad] = _least_violation(A0[bad], b0[bad], r0[bad], with_norm)
+            sets[bad], on_sphere[bad], _ = _search(
+                u0[bad], A0[bad], b0[bad] + relax[bad].unsqueeze(-1), r0[bad], with_norm)
 
-    # differentiable closed form of the winning active set
-    k = flat[1].shape[1]
-    A_ext = torch.cat([flat[1], flat[1].new_zeros(flat[1].shape[0], 1, d)], 1)
-    b_ext = torch.cat([flat[2] + relax.unsqueeze(-1), flat[2].new_zeros(flat[2].shape[0], 1)], 1)
-    rows = torch.arange(A_ext.shape[0], device=A.device).unsqueeze(-1)
-    u, _ = _candidates(flat[0], A_ext[rows, sets], b_ext[rows, sets], sets == k, on_sphere,
-                       flat_r)
-    active = (sets < k).sum(-1)
+    # differentiable closed form of the winning active set, component-first
+    A_ext = torch.cat([A_flat, A_flat.new_zeros(N, 1, d)], 1)
+    b_ext = torch.cat([b_flat + relax.unsqueeze(-1), b_flat.new_zeros(N, 1)], 1)
+    rows = torch.arange(N, device=A.device).unsqueeze(-1)
+    u, _ = _candidates(u_flat.T, A_ext[rows, sets].permute(1, 2, 0), b_ext[rows, sets].T,
+                       (sets == k).T, on_sphere, r_flat)
     return QPSolution(
-        action=u.reshape(*batch, d),
+        action=u.T.reshape(*batch, d),
         infeasible=(~found).reshape(batch),
-        active_rows=active.reshape(batch),
+        active_rows=(sets < k).sum(-1).reshape(batch),
         norm_active=on_sphere.reshape(batch),
         relaxation=relax.reshape(batch),
     )

@@ -1,0 +1,186 @@
+"""CBFShield: barrier formulas, transform contract, TorchRL integration and measured safety."""
+
+import pickle
+
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs import Compose, ParallelEnv, StepCounter, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from safe_marl.envs import PatrolEnv
+from safe_marl.safety import BarrierConfig, CBFSafetyFilter, CBFShield, make_safety_module
+from safe_marl.safety.barriers import pair_barrier, wall_barrier
+from safe_marl.safety.constraints import collision_rows
+from safe_marl.stress import measure
+
+
+def patrol_filter(env: PatrolEnv, **barrier) -> CBFSafetyFilter:
+    cfg = env.config
+    return CBFSafetyFilter(cfg.agent_radius, cfg.a_max, BarrierConfig(d_s=cfg.d_s, **barrier),
+                           cfg.arena_half_size)
+
+
+def shielded(num_envs: int = 4, seed: int = 0, **env_kwargs) -> TransformedEnv:
+    env = PatrolEnv(num_envs=num_envs, seed=seed, **env_kwargs)
+    return TransformedEnv(env, CBFShield(patrol_filter(env)))
+
+
+# ---------------------------------------------------------------- barrier formulas
+@pytest.mark.parametrize("barrier", ["inverse", "linear"])
+def test_pair_row_is_the_barrier_derivative(barrier):
+    """-dp.da <= rhs  <=>  dh/dt >= -alpha(h): rhs - (-dp.da) == n (dh/dt + alpha(h))."""
+    g = torch.Generator().manual_seed(0)
+    dp = torch.randn(500, 2, generator=g, dtype=torch.float64) * 0.3
+    dp[:, 0] += 1.5  # centre distance well above D
+    dv = torch.randn(500, 2, generator=g, dtype=torch.float64) * 0.3
+    da = torch.randn(500, 2, generator=g, dtype=torch.float64)
+    D, A = torch.tensor(0.3, dtype=torch.float64), torch.tensor(2.0, dtype=torch.float64)
+    gamma = 0.7
+    row, rhs, h, ok = pair_barrier(dp, dv, D, A, gamma, barrier)
+    assert ok.all()
+    eps = 1e-6  # central difference of h along p' = v, v' = a
+    h_of = lambda p, v: pair_barrier(p, v, D, A, gamma, barrier)[2]  # noqa: E731
+    h_dot = (h_of(dp + eps * dv, dv + eps * da) - h_of(dp - eps * dv, dv - eps * da)) / (2 * eps)
+    alpha = gamma * h**3 if barrier == "inverse" else gamma * h
+    n = dp.norm(dim=-1)
+    torch.testing.assert_close(rhs - (row * da).sum(-1), n * (h_dot + alpha), atol=1e-6, rtol=1e-6)
+
+
+def test_wall_row_is_the_barrier_derivative():
+    g = torch.Generator().manual_seed(1)
+    normal = torch.tensor([1.0, 0.0], dtype=torch.float64)
+    p = torch.rand(300, 2, generator=g, dtype=torch.float64) * 0.5
+    v = torch.randn(300, 2, generator=g, dtype=torch.float64) * 0.3
+    a = torch.randn(300, 2, generator=g, dtype=torch.float64)
+    amax, d_s, gamma, L = torch.tensor(1.0, dtype=torch.float64), 0.05, 2.0, 1.0
+
+    def h_of(p, v):
+        return wall_barrier(normal, L - p[..., 0], v, amax, d_s, gamma, "inverse")[2]
+
+    row, rhs, h, ok = wall_barrier(normal, L - p[..., 0], v, amax, d_s, gamma, "inverse")
+    eps = 1e-6
+    h_dot = (h_of(p + eps * v, v + eps * a) - h_of(p - eps * v, v - eps * a)) / (2 * eps)
+    torch.testing.assert_close(rhs - (row * a).sum(-1), h_dot + gamma * h**3, atol=1e-6,
+                               rtol=1e-6)
+
+
+def test_out_of_domain_commands_full_separation_without_nan():
+    # two agents overlapping the required distance: rows demand a_max straight apart
+    p = torch.tensor([[[0.0, 0.0], [0.1, 0.0]]])
+    v = torch.tensor([[[0.5, 0.0], [-0.5, 0.0]]])
+    A, b, mask, ood = collision_rows(p, v, 0.05, 1.0, BarrierConfig())
+    assert ood.all() and torch.isfinite(A).all() and torch.isfinite(b).all()
+    safe = CBFSafetyFilter(0.05, 1.0)(torch.zeros(1, 2, 2), p, v)
+    torch.testing.assert_close(safe[0], torch.tensor([[[-1.0, 0.0], [1.0, 0.0]]]), atol=1e-4,
+                               rtol=0)
+    assert safe[5].all()
+
+
+def test_split_and_observed_cooperation_agree_when_the_neighbour_brakes_its_share():
+    p = torch.tensor([[[0.0, 0.0], [0.6, 0.1]]])
+    v = torch.tensor([[[0.8, 0.0], [-0.8, 0.0]]])
+    split = collision_rows(p, v, 0.05, 1.0, BarrierConfig(cooperation="split"))
+    b_half = split[1][0, 0, 0]
+    dp = p[0, 0] - p[0, 1]
+    # agent 1 applies exactly its half: -dp_10 . a_1 = dp . a_1 = b / 2
+    a_1 = b_half * dp / dp.square().sum()
+    acc = torch.stack([torch.zeros(2), a_1]).unsqueeze(0)
+    observed = collision_rows(p, v, 0.05, 1.0, BarrierConfig(cooperation="observed"),
+                              neighbour_acceleration=acc)
+    torch.testing.assert_close(observed[1][0, 0, 0], b_half, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(observed[0], split[0])
+
+
+def test_sensing_radius_and_k_nearest_mask_rows():
+    p = torch.tensor([[[0.0, 0.0], [0.5, 0.0], [-0.9, 0.0]]])
+    v = torch.zeros_like(p)
+    _, _, mask, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(sensing_radius=0.5))
+    # agent 0 sees agent 1 (gap 0.4) but not agent 2 (gap 0.8); no walls given
+    assert mask[0, 0].tolist() == [True, False]
+    _, _, mask, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(k_nearest=1))
+    assert mask[0, 2, :2].tolist() == [True, False]  # agent 2: nearest is agent 0
+
+
+# ---------------------------------------------------------------- the transform
+def test_specs_and_recorded_entries():
+    env = shielded(num_envs=4)
+    check_env_specs(env)
+    check_env_specs(shielded(num_envs=3, n_agents=5, n_obstacles=6, random_obstacles=True))
+    td = env.rollout(30, break_when_any_done=False)
+    nxt = td["next", "agents"]
+    torch.testing.assert_close(nxt["shield_nominal_action"], td["agents", "action"])
+    torch.testing.assert_close(nxt["shield_action"], nxt["applied_acceleration"])
+    moved = (nxt["shield_action"] - nxt["shield_nominal_action"]).norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(moved, nxt["shield_correction"], atol=1e-5, rtol=1e-5)
+    assert torch.equal(nxt["shield_intervened"], moved > 1e-6 * (1 + td["agents", "action"].norm(
+        dim=-1, keepdim=True)))
+
+
+def test_minimal_interference_far_from_everything():
+    env = shielded(num_envs=1, n_obstacles=0, obstacle_positions=[])
+    td = env.reset()
+    env.base_env.position[:] = torch.tensor([[-0.5, 0.0], [0.5, 0.0]])
+    td = env.base_env._observe(torch.zeros(1, 2, 2)).update(td.select("done", "terminated",
+                                                                        "truncated"))
+    td["agents", "action"] = torch.tensor([[[0.0, 0.3], [0.0, -0.3]]])
+    out = env.step(td)
+    assert torch.equal(out["next", "agents", "shield_action"], td["agents", "action"])
+    assert not out["next", "agents", "shield_intervened"].any()
+
+
+def test_works_in_compose_with_collector_and_batch_shapes():
+    env = PatrolEnv(num_envs=4, seed=3)
+    tenv = TransformedEnv(env, Compose(CBFShield(patrol_filter(env)), StepCounter()))
+    collector = Collector(tenv, policy=None, frames_per_batch=40, total_frames=80)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2
+    assert not batches[-1]["next", "collision"].any()
+    assert ("next", "agents", "shield_action") in batches[-1].keys(True)
+    # the filter itself on an extra leading batch shape equals the flat result
+    g = torch.Generator().manual_seed(0)
+    p = torch.rand(3, 5, 2, 2, generator=g) * 1.6 - 0.8
+    v = torch.randn(3, 5, 2, 2, generator=g) * 0.5
+    u = torch.randn(3, 5, 2, 2, generator=g)
+    f = CBFSafetyFilter(0.05, 1.0, arena_half_size=1.0)
+    batched = f(u, p, v)[0]
+    flat = f(u.reshape(15, 2, 2), p.reshape(15, 2, 2), v.reshape(15, 2, 2))[0]
+    torch.testing.assert_close(batched.reshape(15, 2, 2), flat)
+
+
+def test_pickles_and_runs_in_parallel_env():
+    tenv = shielded(num_envs=2)
+    clone = pickle.loads(pickle.dumps(tenv.transform))
+    assert isinstance(clone, CBFShield)
+    penv = ParallelEnv(2, shielded, mp_start_method="fork")
+    try:
+        td = penv.rollout(5)
+    finally:
+        penv.close()
+    assert td["next", "agents", "shield_action"].shape == (2, 4, 5, 2, 2)  # workers, envs, t
+
+
+def test_safety_module_is_differentiable_end_to_end():
+    torch.manual_seed(0)
+    env = PatrolEnv(num_envs=64, seed=0)
+    td = env.reset()
+    actor = torch.nn.Linear(td["agents", "observation"].shape[-1], 2)
+    module = make_safety_module(patrol_filter(env), out_action_key=("agents", "safe_action"))
+    td["agents", "action"] = 3 * torch.tanh(actor(td["agents", "observation"]))
+    module(td)
+    loss = td["agents", "safe_action"].square().sum()
+    loss.backward()
+    assert torch.isfinite(actor.weight.grad).all() and actor.weight.grad.abs().sum() > 0
+
+
+# ---------------------------------------------------------------- measured safety
+@pytest.mark.parametrize("n_agents", [2, 6])
+def test_adversarial_nominal_actions_never_violate(n_agents):
+    """CI-sized version of ``python -m safe_marl.stress`` (>= 50,000 agent-steps in total)."""
+    barrier = BarrierConfig()
+    shielded_run = measure(n_agents, "nearest", True, 25_000, barrier, num_envs=256, seed=7)
+    baseline = measure(n_agents, "nearest", False, 25_000, barrier, num_envs=256, seed=7)
+    assert shielded_run["violating_agent_steps"] == 0, shielded_run
+    assert shielded_run["min_gap"] > 0.075
+    assert baseline["violating_agent_steps"] > 1000, baseline
