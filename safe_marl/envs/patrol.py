@@ -112,7 +112,10 @@ class PatrolEnv(EnvBase):
 
     # ------------------------------------------------------------------ seeding
     def _set_seed(self, seed: int | None) -> None:
-        self.generator.manual_seed(int(torch.seed() if seed is None else seed) % 2**63)
+        if seed is None:
+            self.generator.seed()  # fresh entropy; never touches torch's global generator
+        else:
+            self.generator.manual_seed(int(seed) % 2**63)
 
     # ------------------------------------------------------------------ reset
     def _reset_mask(self, tensordict: TensorDictBase | None) -> torch.Tensor:
@@ -134,10 +137,12 @@ class PatrolEnv(EnvBase):
         if count:
             clearance = cfg.d_s + cfg.start_clearance
             if cfg.random_obstacles:
+                # gap > clearance + r to check-in discs (radius d_c): an agent within d_c of a
+                # check-in point clears every obstacle by > clearance. (+2r jammed 6 obstacles.)
                 no_blockers = self.checkin_points.expand(count, *self.checkin_points.shape)
                 self.obstacle_position[mask] = patrol_task.sample_clear_points(
                     self.generator, count, cfg.n_obstacles, cfg.obstacle_radius,
-                    clearance + 2 * cfg.agent_radius, cfg.arena_half_size,
+                    clearance + cfg.agent_radius, cfg.arena_half_size,
                     no_blockers, torch.full(no_blockers.shape[:-1], cfg.d_c, device=self.device),
                 )
             obstacles_p, obstacles_r = self.obstacle_position[mask], self.obstacle_radius[mask]

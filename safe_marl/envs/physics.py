@@ -16,7 +16,7 @@ def clip_to_norm(action: Tensor, a_max: float) -> Tensor:
     Actions inside the ball are returned unchanged; longer ones keep their direction.
     """
     norm = action.norm(dim=-1, keepdim=True)
-    return action * (a_max / norm.clamp_min(a_max))
+    return action / (norm / a_max).clamp_min(1.0)  # exactly ``action`` inside the ball
 
 
 def double_integrator_step(

@@ -210,6 +210,9 @@ def solve_safety_qp(
     if A.shape[:-2] != batch or A.shape[-1] != d or b.shape != A.shape[:-1]:
         raise ValueError(f"A must be [*B, k, {d}] and b [*B, k] for u_hat {tuple(u_hat.shape)}, "
                          f"got A {tuple(A.shape)}, b {tuple(b.shape)}")
+    if row_mask is not None and (row_mask.shape != b.shape or row_mask.dtype != torch.bool):
+        raise ValueError(f"row_mask must be a bool tensor shaped like b {tuple(b.shape)}, got "
+                         f"{row_mask.dtype} {tuple(row_mask.shape)}")
     if bound not in ("norm", "box"):
         raise ValueError(f"bound must be 'norm' or 'box', got {bound!r}")
     radius = torch.as_tensor(a_max, dtype=u_hat.dtype, device=u_hat.device).expand(batch)
@@ -228,8 +231,9 @@ def solve_safety_qp(
         b = torch.cat([b, radius.unsqueeze(-1).expand(*batch, 2 * d)], -1)
         radius = torch.full_like(radius, float("inf"))
 
-    u_flat, A_flat = u_hat.reshape(-1, d), A.reshape(-1, A.shape[-2], d)
-    b_flat, r_flat = b.reshape(-1, A.shape[-2]), radius.reshape(-1)
+    u_flat = u_hat.reshape(-1, d)  # explicit N below: reshape(-1, 0, d) is ambiguous for k = 0
+    A_flat = A.reshape(len(u_flat), A.shape[-2], d)
+    b_flat, r_flat = b.reshape(len(u_flat), A.shape[-2]), radius.reshape(-1)
     N, k = A_flat.shape[:2]
     sets = torch.full((N, d), k, dtype=torch.long, device=A.device)  # default: no active row
     on_sphere = torch.zeros(N, dtype=torch.bool, device=A.device)

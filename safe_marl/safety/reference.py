@@ -9,7 +9,10 @@ one instance at a time with an off-the-shelf solver, in float64:
 
 - ``bound="box"``: a plain QP, handed to :func:`qpsolvers.solve_qp` with the box as
   ``lb``/``ub`` (``solver`` in ``"daqp"``, ``"quadprog"``, ``"clarabel"``). quadprog raising
-  ``ValueError`` and the others returning ``None`` both count as infeasible.
+  ``ValueError`` and the others returning ``None`` both count as infeasible. daqp runs with
+  ``primal_tol = dual_tol = 1e-12``: its default ``primal_tol = 1e-6`` leaves rows violated by
+  less than that out of the active set, which near the vertex of two near-parallel rows moves
+  the solution by up to ``1e-6 / angle`` (``~5e-4`` measured at angles ``~1e-3``).
 - ``bound="norm"``: qpsolvers has no second-order cone, so the problem goes straight to
   Clarabel's conic API (the ``clarabel`` package qpsolvers wraps) as
   ``min 1/2 u^T I u - u_hat^T u  s.t.  h - G u in K`` with ``G = [A; 0; -I]``,
@@ -44,6 +47,7 @@ import scipy.sparse as sp
 
 _BOX_SOLVERS = ("daqp", "quadprog", "clarabel")
 _TIGHT = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}
+_DAQP_TIGHT = {"primal_tol": 1e-12, "dual_tol": 1e-12}
 #: KKT certificate tolerance of a polished point (normalised rows)
 _CERT_TOL = 1e-9
 #: slack thresholds tried, after the dual-vs-slack rule, to guess the active set
@@ -218,6 +222,8 @@ def _solve_box(
     d = u_hat.shape[0]
     P, G = np.eye(d), A
     kwargs: dict[str, Any] = {}
+    if solver == "daqp":  # default primal_tol 1e-6 drops rows violated by less: ~1e-3 errors
+        kwargs = dict(_DAQP_TIGHT)  # at the vertex of near-parallel rows
     if solver == "clarabel":  # sparse input (no conversion warning), tight tolerances
         P, G, kwargs = sp.csc_matrix(P), sp.csc_matrix(A), dict(_TIGHT)
     lb, ub = np.full(d, -a_max), np.full(d, a_max)

@@ -1,0 +1,5 @@
+# @package _global_
+# MADDPG-CBF on the patrol task: every executed action goes through the CBF shield.
+defaults:
+  - override /env: patrol
+  - override /shield: cbf

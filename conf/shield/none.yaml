@@ -1,0 +1,2 @@
+# No safety layer: the plain MADDPG baseline.
+enabled: false

@@ -1,0 +1,33 @@
+"""Per-episode accounting from rollouts: returns, collisions by kind, check-ins, shield use."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+
+def episode_stats(rollout: TensorDictBase, checkin_agents: list[int]) -> dict[str, torch.Tensor]:
+    """Statistics of complete episodes, from a rollout of batch shape ``[E, T]`` (one episode
+    per env, ``T`` = episode length). Every value has shape ``[E]``.
+
+    A *collision episode* has at least one step where some agent's gap is ``<= d_s`` (Table I).
+    Violation counts are agent-steps by kind; check-ins are the last agent-wise
+    ``targets_reached`` of the ``checkin_agents`` (Patrolman II), summed.
+    """
+    nxt = rollout["next"]
+    agents = nxt["agents"]
+    reward = agents["reward"].squeeze(-1)  # [E, T, n]
+    stats = {
+        "total_reward": reward.sum((1, 2)),
+        "collision": nxt["collision"].any(1).squeeze(-1),
+        "collision_steps": nxt["collision"].sum((1, 2)),
+    }
+    for i in range(reward.shape[-1]):
+        stats[f"reward_agent{i}"] = reward[..., i].sum(1)
+    for kind in ("agent", "obstacle", "wall"):
+        stats[f"violations_{kind}"] = agents[f"violation_{kind}"].sum((1, 2, 3))
+    stats["checkins"] = agents["targets_reached"][:, -1, list(checkin_agents), 0].sum(-1)
+    if "shield_intervened" in agents.keys():
+        stats["shield_interventions"] = agents["shield_intervened"].sum((1, 2, 3))
+        stats["shield_infeasible"] = agents["shield_infeasible"].sum((1, 2, 3))
+    return stats
