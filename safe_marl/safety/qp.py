@@ -17,9 +17,10 @@ more with autograd, so gradients w.r.t. ``u_hat``, ``A``, ``b`` and ``a_max`` ar
 active set's closed form (the standard QP-layer derivative, cf. OptNet).
 
 Infeasible instances (the rows and the bound have no common point) fall back to the *least
-maximal violation*: every normalised row is relaxed by the smallest ``t >= 0`` that makes the
-problem feasible (found by bisection on the exact feasibility test), and the relaxed QP is
-solved. Such instances are flagged; the result is always finite.
+maximal violation*: every normalised row (not the bound, norm or box: it stays hard) is relaxed
+by the smallest ``t >= 0`` that makes the problem feasible (found by bisection on the exact
+feasibility test), and the relaxed QP is solved. Such instances are flagged; the result is
+always finite.
 """
 
 from __future__ import annotations
@@ -165,16 +166,25 @@ def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, with_norm: bool
     return sets[best], norm_flag[best], torch.isfinite(dist.gather(1, best[:, None])).squeeze(1)
 
 
-def _least_violation(A: Tensor, b: Tensor, radius: Tensor, with_norm: bool) -> Tensor:
-    """Smallest ``t >= 0`` such that ``A u <= b + t, ||u|| <= radius`` is feasible (bisection)."""
+def _least_violation(
+    A: Tensor, b: Tensor, radius: Tensor, with_norm: bool, lin: Tensor
+) -> Tensor:
+    """Smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is feasible (bisection).
+
+    ``lin`` ``[k]`` is 1 on the linear rows, 0 on the box rows: the bound itself is never relaxed.
+    """
     hi = (-b).amax(-1).clamp_min(0) * (1 + 1e-6) + 1e-12  # u = 0 is feasible at t = hi
     lo = torch.zeros_like(hi)
     zero = torch.zeros(A.shape[0], A.shape[-1], dtype=A.dtype, device=A.device)
     for _ in range(40 if A.dtype == torch.float64 else 24):
         mid = (lo + hi) / 2
-        ok = _search(zero, A, b + mid.unsqueeze(-1), radius, with_norm)[2]
+        ok = _search(zero, A, b + mid.unsqueeze(-1) * lin, radius, with_norm)[2]
         hi, lo = torch.where(ok, mid, hi), torch.where(ok, lo, mid)
-    return hi
+    # the test above accepts points violating by up to its tolerance, so ``hi`` may undercut the
+    # exact minimum by that much; the relaxed set can then be empty for the exact candidates of
+    # another ``u_hat`` (e.g. a tangent point of the sphere with rho^2 < 0). Two tolerances more
+    # make it non-empty with interior, so the final search always finds its projection.
+    return hi + 2 * _tolerance(zero, radius)
 
 
 def solve_safety_qp(
@@ -225,6 +235,7 @@ def solve_safety_qp(
     A = torch.where(keep.unsqueeze(-1), A / torch.where(keep, norm, 1).unsqueeze(-1), 0)
     b = torch.where(keep, b / torch.where(keep, norm, 1), 1)
     with_norm = bound == "norm"
+    k_lin = A.shape[-2]  # the relaxation of infeasible instances is on these rows only
     if not with_norm:  # the box is 2 d more rows, the sphere is off
         eye = torch.eye(d, dtype=A.dtype, device=A.device).expand(*batch, d, d)
         A = torch.cat([A, eye, -eye], -2)
@@ -239,6 +250,7 @@ def solve_safety_qp(
     on_sphere = torch.zeros(N, dtype=torch.bool, device=A.device)
     found = torch.ones(N, dtype=torch.bool, device=A.device)
     relax = torch.zeros_like(r_flat)
+    lin = (torch.arange(k, device=A.device) < k_lin).to(A.dtype)  # [k], 0 on the box rows
     with torch.no_grad():
         u0, A0, b0, r0 = (x.detach() for x in (u_flat, A_flat, b_flat, r_flat))
         # minimal interference: a nominal action that satisfies everything is returned as is
@@ -249,13 +261,13 @@ def solve_safety_qp(
                 u0[chunk], A0[chunk], b0[chunk], r0[chunk], with_norm)
         bad = (~found).nonzero().squeeze(-1)
         if len(bad):
-            relax[bad] = _least_violation(A0[bad], b0[bad], r0[bad], with_norm)
+            relax[bad] = _least_violation(A0[bad], b0[bad], r0[bad], with_norm, lin)
             sets[bad], on_sphere[bad], _ = _search(
-                u0[bad], A0[bad], b0[bad] + relax[bad].unsqueeze(-1), r0[bad], with_norm)
+                u0[bad], A0[bad], b0[bad] + relax[bad].unsqueeze(-1) * lin, r0[bad], with_norm)
 
     # differentiable closed form of the winning active set, component-first
     A_ext = torch.cat([A_flat, A_flat.new_zeros(N, 1, d)], 1)
-    b_ext = torch.cat([b_flat + relax.unsqueeze(-1), b_flat.new_zeros(N, 1)], 1)
+    b_ext = torch.cat([b_flat + relax.unsqueeze(-1) * lin, b_flat.new_zeros(N, 1)], 1)
     rows = torch.arange(N, device=A.device).unsqueeze(-1)
     u, _ = _candidates(u_flat.T, A_ext[rows, sets].permute(1, 2, 0), b_ext[rows, sets].T,
                        (sets == k).T, on_sphere, r_flat)
