@@ -247,7 +247,9 @@ def test_reference_solvers_agree() -> None:
 # properties
 
 
-finite = st.floats(-2.0, 2.0, allow_nan=False, allow_subnormal=False)
+#: row and rhs entries: 0 or ``1e-3 <= |x| <= 2`` (a row of norm 1e-158 normalises to a rhs of
+#: 1e158, which no reference solver digests)
+finite = st.one_of(st.just(0.0), st.floats(1e-3, 2.0), st.floats(-2.0, -1e-3))
 
 
 @st.composite
@@ -363,10 +365,13 @@ def test_kkt_conditions(instance) -> None:
     assert not sol.norm_active or (radius is not None and abs(np.linalg.norm(u) - radius) <= tol)
 
 
-@HYPOTHESIS
+@settings(HYPOTHESIS, max_examples=12)
 @given(st.data())
 def test_batch_shapes_and_row_mask(data) -> None:
-    """A ``[3, 4, 5, d]`` batch equals instance-by-instance solves; masked rows are ignored."""
+    """A ``[3, 4, 5, d]`` batch (``a_max`` ``[3, 1, 5]``) equals the flat ``[60, d]`` batch and
+    single-instance solves; masked rows are ignored (same result as dropping them: to rounding
+    where feasible, to ``1e-8`` on flagged instances, whose relaxed set is a sliver ``~1e-9``
+    wide where near-tied candidates may swap)."""
     d = data.draw(st.sampled_from([2, 3]))
     bound = data.draw(st.sampled_from(["norm", "box"]))
     k = data.draw(st.integers(0, 4))
@@ -374,11 +379,16 @@ def test_batch_shapes_and_row_mask(data) -> None:
     rng = np.random.default_rng(seed)
     u = rng.normal(size=(3, 4, 5, d))
     A = rng.normal(size=(3, 4, 5, k, d))
-    b = rng.normal(size=(3, 4, 5, k)) * 0.5
+    b = rng.normal(size=(3, 4, 5, k)) * 0.5 + 0.2  # a few infeasible instances, not many
     a_max = rng.uniform(0.5, 2.0, (3, 1, 5))  # broadcast to the batch
-    sol = solve_safety_qp(*_torch(u, A, b, a_max), bound=bound)
+    a_max_t = torch.as_tensor(a_max)
+    sol = solve_safety_qp(*_torch(u, A, b), a_max=a_max_t, bound=bound)
     assert sol.action.shape == (3, 4, 5, d) and sol.infeasible.shape == (3, 4, 5)
-    for i, j, m in [(0, 0, 0), (2, 3, 4), (1, 2, 3)]:
+    flat = solve_safety_qp(*_torch(u.reshape(60, d), A.reshape(60, k, d), b.reshape(60, k)),
+                           a_max=a_max_t.expand(3, 4, 5).reshape(60), bound=bound)
+    torch.testing.assert_close(sol.action.reshape(60, d), flat.action, rtol=0, atol=1e-12)
+    assert torch.equal(sol.infeasible.reshape(60), flat.infeasible)
+    for i, j, m in [(0, 0, 0), (2, 3, 4)]:
         one = solve_safety_qp(*_torch(u[i, j, m], A[i, j, m], b[i, j, m]),
                               a_max=float(a_max[i, 0, m]), bound=bound)
         torch.testing.assert_close(sol.action[i, j, m], one.action, rtol=0, atol=1e-12)
@@ -392,9 +402,11 @@ def test_batch_shapes_and_row_mask(data) -> None:
     A_all = np.concatenate([A, junk_A], -2)[..., order, :]
     b_all = np.concatenate([b, junk_b], -1)[..., order]
     mask = torch.as_tensor(order < k).expand(3, 4, 5, k + n_junk)
-    masked = solve_safety_qp(*_torch(u, A_all, b_all, a_max), row_mask=mask, bound=bound)
-    torch.testing.assert_close(masked.action, sol.action, rtol=0, atol=1e-12)
+    masked = solve_safety_qp(*_torch(u, A_all, b_all), row_mask=mask, a_max=a_max_t, bound=bound)
     assert torch.equal(masked.infeasible, sol.infeasible)
+    ok = ~sol.infeasible
+    torch.testing.assert_close(masked.action[ok], sol.action[ok], rtol=0, atol=1e-12)
+    torch.testing.assert_close(masked.action, sol.action, rtol=0, atol=1e-8)
 
 
 # --------------------------------------------------------------------------------------------

@@ -16,7 +16,7 @@ from torch import Tensor
 from safe_marl.safety.barriers import pair_barrier, wall_barrier
 
 
-@dataclass(frozen=True)
+@dataclass
 class BarrierConfig:
     """How each agent builds its barrier rows.
 
