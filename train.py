@@ -1,8 +1,9 @@
-"""Entry point: ``python train.py +experiment=patrol_cbf`` (Hydra; see conf/).
+"""Entry point: ``python train.py +experiment=patrol_cbf`` (Hydra; every setting in conf/).
 
-Until the MADDPG pipeline lands this runs the experiment's environment, shield included, under
-a random policy for ``rollout.episodes`` episodes and reports collision statistics; the results
-go to ``summary.json`` in the Hydra run folder.
+``task=train`` (default) trains MADDPG / MADDPG-CBF and writes ``episodes.csv`` (one row per
+training episode), TorchRL logger output, ``checkpoint.pt``, ``final_eval.pt`` and
+``summary.json`` into the Hydra run folder; ``task=random_rollout`` reports the collision
+statistics of uniformly random actions. ``resume=<run folder>`` continues a run in its folder.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from safe_marl.config import Config, register_configs
-from safe_marl.rollout import random_rollout, summary
 
 register_configs()
 log = logging.getLogger(__name__)
@@ -25,9 +25,16 @@ log = logging.getLogger(__name__)
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(dict_cfg: DictConfig) -> dict[str, float]:
     cfg: Config = OmegaConf.to_object(dict_cfg)  # runs every dataclass's validation
-    result = summary(random_rollout(cfg))
-    out = Path(HydraConfig.get().runtime.output_dir)
-    (out / "summary.json").write_text(json.dumps(result, indent=1))
+    run_dir = Path(cfg.resume or HydraConfig.get().runtime.output_dir)
+    if cfg.task == "train":
+        from safe_marl.training import train
+
+        result = train(cfg, run_dir)
+    else:
+        from safe_marl.rollout import random_rollout, summary
+
+        result = summary(random_rollout(cfg))
+    (run_dir / "summary.json").write_text(json.dumps(result, indent=1))
     log.info("shield=%s %s", cfg.shield.enabled, json.dumps(result))
     return result
 

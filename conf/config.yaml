@@ -4,7 +4,17 @@ defaults:
   - schema
   - env: patrol
   - shield: cbf
+  - algorithm: maddpg
+  - logger: csv
   - _self_
 
+task: train
 seed: 0
 device: cpu
+resume: null
+train:
+  episodes: 5000
+  num_envs: 50
+  eval_every: 500
+  eval_episodes: 50
+  checkpoint_every: 500

@@ -10,6 +10,7 @@ Prints tables and writes ``outputs/bench/bench.json``.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import platform
 import statistics
@@ -77,8 +78,8 @@ def bench_shield(batches: list[int], rows: int, repeats: int, reference_n: int) 
         solvers = ("daqp", "quadprog", "clarabel") if bound == "box" else ("clarabel",)
         ref_rate = {}
         for solver in solvers:
-            sec = median_seconds(lambda s=solver: solve_reference(u, A, b, bound=bound, solver=s),
-                                 max(1, repeats // 2))
+            sec = median_seconds(functools.partial(solve_reference, u, A, b, bound=bound,
+                                                   solver=solver), max(1, repeats // 2))
             ref_rate[solver] = reference_n / sec
         mine = solve_safety_qp(u, A, b, bound=bound).action.numpy()
         ref, feasible = solve_reference(u, A, b, bound=bound, solver=solvers[0])
@@ -87,7 +88,8 @@ def bench_shield(batches: list[int], rows: int, repeats: int, reference_n: int) 
         for batch in batches:
             for dtype in (torch.float32, torch.float64):
                 inst = random_instances(batch, rows, dtype)
-                sec = median_seconds(lambda i=inst: solve_safety_qp(*i, bound=bound), repeats)
+                sec = median_seconds(functools.partial(solve_safety_qp, *inst, bound=bound),
+                                     repeats)
                 out.append(dict(bound=bound, batch=batch, rows=rows, dtype=str(dtype)[6:],
                                 qps_per_s=batch / sec, ms_per_call=sec * 1e3,
                                 fastest_reference=best, reference_qps_per_s=ref_rate[best],

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 from hydra.core.config_store import ConfigStore
 
+from safe_marl.algorithms.maddpg import MADDPGConfig
 from safe_marl.envs.config import PatrolConfig
 from safe_marl.safety.constraints import BarrierConfig
 
@@ -17,6 +18,17 @@ class ShieldConfig:
     enabled: bool = True
     bound: str = "norm"
     barrier: BarrierConfig = field(default_factory=BarrierConfig)
+    #: what the critic learns from: the applied ``safe`` action (Algorithm 1) or the ``nominal``
+    learn_from: str = "safe"
+    #: the actor loss differentiates through the safety layer
+    differentiable: bool = False
+
+    def __post_init__(self) -> None:
+        if self.learn_from not in ("safe", "nominal"):
+            raise ValueError(f"shield.learn_from must be 'safe' or 'nominal', got "
+                             f"{self.learn_from!r}")
+        if self.bound not in ("norm", "box"):
+            raise ValueError(f"shield.bound must be 'norm' or 'box', got {self.bound!r}")
 
 
 @dataclass
@@ -28,12 +40,53 @@ class RolloutConfig:
 
 
 @dataclass
+class TrainConfig:
+    """Episodes are collected ``num_envs`` at a time; every env runs one full episode per
+    collected batch, so each batch holds exactly ``num_envs`` complete training episodes."""
+
+    episodes: int = 5000  # the paper: 5,000 episodes per run
+    num_envs: int = 50
+    eval_every: int = 500  # episodes between evaluations (0: only the final one)
+    eval_episodes: int = 50
+    checkpoint_every: int = 500  # episodes between checkpoints
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "num_envs", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("eval_every", "checkpoint_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass
+class LoggerConfig:
+    backend: str = "csv"  # any torchrl.record.loggers.get_logger type: csv, tensorboard, wandb
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("csv", "tensorboard", "wandb", "mlflow"):
+            raise ValueError(f"logger.backend must be csv, tensorboard, wandb or mlflow, got "
+                             f"{self.backend!r}")
+
+
+@dataclass
 class Config:
+    #: ``train`` (MADDPG / MADDPG-CBF) or ``random_rollout`` (collision statistics)
+    task: str = "train"
     seed: int = 0
     device: str = "cpu"
+    #: a previous run folder to continue from (its checkpoint; the replay buffer is not saved)
+    resume: str | None = None
     env: PatrolConfig = field(default_factory=PatrolConfig)
     shield: ShieldConfig = field(default_factory=ShieldConfig)
+    algorithm: MADDPGConfig = field(default_factory=MADDPGConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
+
+    def __post_init__(self) -> None:
+        if self.task not in ("train", "random_rollout"):
+            raise ValueError(f"task must be 'train' or 'random_rollout', got {self.task!r}")
 
 
 def register_configs() -> None:

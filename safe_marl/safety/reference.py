@@ -83,9 +83,10 @@ def _project_active(
     """Nearest point to ``u_hat`` of ``{A_S u = b_S}`` (on ``||u|| = radius`` if given)."""
     d = u_hat.shape[0]
     if len(A_S):
-        _, sv, vt = np.linalg.svd(A_S)
+        left, sv, vt = np.linalg.svd(A_S)
         rank = int((sv > 1e-10 * max(sv[0], 1.0)).sum())
-        c = np.linalg.lstsq(A_S, b_S, rcond=None)[0]  # minimal-norm point of the affine set
+        # minimal-norm point of the affine set (pseudo-inverse from the same SVD)
+        c = vt[:rank].T @ ((left[:, :rank].T @ b_S) / sv[:rank])
         if np.abs(A_S @ c - b_S).max() > _CERT_TOL:
             return None  # inconsistent equalities
         null = vt[rank:].T  # [d, d - rank] orthonormal basis of the null space

@@ -1,0 +1,153 @@
+"""MADDPG / MADDPG-CBF training (Algorithm 1), wired from TorchRL parts in data-flow order:
+env, policy and exploration, critic and loss, collector, replay buffer, loop, evaluation."""
+
+from __future__ import annotations
+
+import csv
+import os
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.record.loggers import get_logger
+from tqdm import tqdm
+
+from safe_marl.algorithms import make_maddpg
+from safe_marl.builders import make_env, make_safety_filter
+from safe_marl.config import Config
+from safe_marl.metrics import episode_stats
+from safe_marl.safety import make_safety_module
+
+CHECKPOINT = "checkpoint.pt"
+EPISODES_CSV = "episodes.csv"
+
+
+def save_atomically(obj: object, path: Path) -> None:
+    """``torch.save`` to a temporary file, then rename: a crash never leaves a torn file."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _replay_keys(cfg: Config) -> list:
+    keys = [("agents", "observation"), ("agents", "action")]
+    if cfg.shield.enabled and cfg.shield.differentiable:  # the safety layer needs the state
+        keys += [("agents", "position"), ("agents", "velocity"), "obstacles"]
+    nxt = [("next", *(k if isinstance(k, tuple) else (k,))) for k in keys[:1] + keys[2:]]
+    return keys + nxt + [("next", "agents", k) for k in ("reward", "done", "terminated")]
+
+
+def evaluate(cfg: Config, policy, episodes: int, seed: int) -> tuple[dict, TensorDictBase]:
+    """Deterministic-policy episodes on separate seeded envs; returns stats and trajectories."""
+    env = make_env(cfg.env, cfg.shield, episodes, seed, cfg.device)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.rollout(cfg.env.max_steps, policy, break_when_any_done=False)
+    stats = episode_stats(td, cfg.env.checkin_agents)
+    return {k: float(v.float().mean()) for k, v in stats.items()}, td
+
+
+def train(cfg: Config, run_dir: Path) -> dict[str, float]:
+    """Train for ``cfg.train.episodes`` episodes; write per-episode metrics, checkpoints and the
+    final evaluation's trajectories into ``run_dir``. Returns summary numbers."""
+    torch.manual_seed(cfg.seed)
+    env = make_env(cfg.env, cfg.shield, cfg.train.num_envs, cfg.seed, cfg.device)
+    safety = None
+    if cfg.shield.enabled and cfg.shield.differentiable:
+        safety = make_safety_module(make_safety_filter(cfg.env, cfg.shield))
+    algo = make_maddpg(env, cfg.algorithm, safety)
+
+    start_episode = 0
+    if cfg.resume:
+        state = torch.load(Path(cfg.resume) / CHECKPOINT, weights_only=False)
+        algo.loss.load_state_dict(state["loss"])
+        algo.explore.load_state_dict(state["explore"])
+        algo.optimiser.load_state_dict(state["optimiser"])
+        start_episode = state["episodes"]
+        torch.set_rng_state(state["torch_rng"])
+        env.set_seed(cfg.seed + start_episode)
+
+    steps = cfg.env.max_steps
+    remaining = cfg.train.episodes - start_episode
+    batches = -(-max(remaining, 0) // cfg.train.num_envs)
+    collector = Collector(env, algo.explore, frames_per_batch=cfg.train.num_envs * steps,
+                          total_frames=batches * cfg.train.num_envs * steps,
+                          device=cfg.device, auto_register_policy_transforms=False)
+    replay = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(cfg.algorithm.buffer_size, device=cfg.device),
+        batch_size=cfg.algorithm.batch_size,
+    )
+    logger = get_logger(cfg.logger.backend, logger_name=str(run_dir / "logs"),
+                        experiment_name="train")
+    keys = _replay_keys(cfg)
+    csv_path = run_dir / EPISODES_CSV
+    csv_file = open(csv_path, "a", newline="")  # noqa: SIM115 (closed in finally)
+    writer = None
+    episode, collisions, t0 = start_episode, 0, time.perf_counter()
+    bar = tqdm(total=cfg.train.episodes, initial=start_episode, desc="episodes", unit="ep")
+    try:
+        for batch in collector:
+            stats = episode_stats(batch, cfg.env.checkin_agents)
+            take = min(cfg.train.num_envs, cfg.train.episodes - episode)
+            rows = [{"episode": episode + i, **{k: float(v[i]) for k, v in stats.items()}}
+                    for i in range(take)]
+            if writer is None:
+                writer = csv.DictWriter(csv_file, fieldnames=list(rows[0]))
+                if csv_path.stat().st_size == 0:
+                    writer.writeheader()
+            writer.writerows(rows)
+            csv_file.flush()
+            episode += take
+            collisions += int(stats["collision"][:take].sum())
+
+            if cfg.shield.enabled and cfg.shield.learn_from == "safe":
+                batch.set(("agents", "action"), batch.get(("next", "agents", "shield_action")))
+            replay.extend(batch.reshape(-1).select(*keys))
+            for _ in range(cfg.algorithm.updates_per_batch):
+                losses = algo.loss(replay.sample())
+                (losses["loss_actor"] + losses["loss_value"]).backward()
+                torch.nn.utils.clip_grad_norm_(algo.loss.parameters(), cfg.algorithm.max_grad_norm)
+                algo.optimiser.step()
+                algo.optimiser.zero_grad()
+                algo.target_updater.step()
+            algo.explore[1].step(batch.numel())
+            collector.update_policy_weights_()
+
+            means = {k: float(v[:take].float().mean()) for k, v in stats.items()}
+            for key, value in means.items():
+                logger.log_scalar(f"train/{key}", value, step=episode)
+            for key in ("loss_actor", "loss_value"):
+                logger.log_scalar(f"train/{key}", losses[key].item(), step=episode)
+            bar.update(take)
+            bar.set_postfix(mean_return=f"{means['total_reward']:.0f}",
+                            collision_episodes=collisions, checkins=f"{means['checkins']:.2f}")
+
+            if cfg.train.eval_every and episode % cfg.train.eval_every < take \
+                    and episode < cfg.train.episodes:
+                ev, _ = evaluate(cfg, algo.policy, cfg.train.eval_episodes, cfg.seed + 10_000)
+                for key, value in ev.items():
+                    logger.log_scalar(f"eval/{key}", value, step=episode)
+            if cfg.train.checkpoint_every and (episode % cfg.train.checkpoint_every < take
+                                               or episode >= cfg.train.episodes):
+                save_atomically({"loss": algo.loss.state_dict(),
+                                 "explore": algo.explore.state_dict(),
+                                 "optimiser": algo.optimiser.state_dict(), "episodes": episode,
+                                 "torch_rng": torch.get_rng_state()}, run_dir / CHECKPOINT)
+            if episode >= cfg.train.episodes:
+                break
+    finally:
+        bar.close()
+        csv_file.close()
+        collector.shutdown()
+
+    final, trajectories = evaluate(cfg, algo.policy, cfg.train.eval_episodes, cfg.seed + 20_000)
+    save_atomically(trajectories.select("agents", "obstacles", ("next", "agents")).cpu(),
+                    run_dir / "final_eval.pt")
+    for key, value in final.items():
+        logger.log_scalar(f"final_eval/{key}", value, step=episode)
+    return {"episodes": episode, "collision_episodes": collisions,
+            "train_seconds": time.perf_counter() - t0,
+            **{f"final_eval_{k}": v for k, v in final.items()}}

@@ -1,0 +1,69 @@
+"""train.py end to end through Hydra: metrics, checkpoints, resume, determinism, bad configs."""
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["train.episodes=6", "train.num_envs=3", "train.eval_every=3", "train.eval_episodes=2",
+        "train.checkpoint_every=3", "algorithm.batch_size=64", "algorithm.updates_per_batch=2",
+        "algorithm.buffer_size=5000"]
+
+
+def run(run_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "train.py", *overrides, f"hydra.run.dir={run_dir}"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )
+
+
+def episodes(run_dir: Path) -> list[dict]:
+    with open(run_dir / "episodes.csv") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("experiment", ["patrol_cbf", "patrol_maddpg"])
+def test_train_end_to_end_then_resume(tmp_path, experiment):
+    out = run(tmp_path, f"+experiment={experiment}", *TINY)
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = episodes(tmp_path)
+    assert [int(r["episode"]) for r in rows] == list(range(6))
+    assert all(float(r["total_reward"]) != 0 for r in rows)
+    if experiment == "patrol_cbf":
+        assert all(float(r["collision"]) == 0 for r in rows)
+        assert all(float(r["shield_interventions"]) > 0 for r in rows)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert state["episodes"] == 6
+    assert (tmp_path / "final_eval.pt").exists() and (tmp_path / "summary.json").exists()
+    assert (tmp_path / ".hydra" / "config.yaml").exists()
+
+    resumed = run(tmp_path / "resume_hydra", f"+experiment={experiment}", *TINY,
+                  "train.episodes=9", f"resume={tmp_path}")
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert [int(r["episode"]) for r in episodes(tmp_path)] == list(range(9))
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["episodes"] == 9
+
+
+def test_same_seed_same_metrics(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        out = run(d, "+experiment=patrol_cbf", *TINY, "seed=3")
+        assert out.returncode == 0, out.stderr[-3000:]
+    assert episodes(a) == episodes(b)
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ("algorithm.lrr=0.1", "lrr"),
+    ("algorithm.lr=-0.1", "algorithm.lr"),
+    ("env.d_s=-0.1", "d_s"),
+    ("shield.learn_from=foo", "learn_from"),
+])
+def test_invalid_config_fails_fast(tmp_path, override, message):
+    out = run(tmp_path, "+experiment=patrol_cbf", override)
+    assert out.returncode != 0
+    assert message in out.stderr
+    assert not (tmp_path / "episodes.csv").exists()
