@@ -13,6 +13,7 @@ import logging
 from pathlib import Path
 
 import hydra
+import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
@@ -25,6 +26,7 @@ log = logging.getLogger(__name__)
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(dict_cfg: DictConfig) -> dict[str, float]:
     cfg: Config = OmegaConf.to_object(dict_cfg)  # runs every dataclass's validation
+    torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.resume or HydraConfig.get().runtime.output_dir)
     if cfg.task == "train":
         from safe_marl.training import train

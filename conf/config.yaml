@@ -11,6 +11,7 @@ defaults:
 task: train
 seed: 0
 device: cpu
+threads: 1
 resume: null
 train:
   episodes: 5000

@@ -104,7 +104,9 @@ def main(argv: list[str] | None = None) -> dict:
                         choices=["env", "shield"])
     parser.add_argument("--quick", action="store_true", help="small sizes, about a minute")
     parser.add_argument("--out", default="outputs/bench/bench.json")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     repeats = 3 if args.quick else 5
     result = {"hardware": f"{platform.processor() or platform.machine()}, "
                           f"{torch.get_num_threads()} torch threads, torch {torch.__version__}"}

@@ -102,7 +102,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--braking-fraction", type=float, default=BarrierConfig.braking_fraction)
     parser.add_argument("--num-envs", type=int, default=512)
     parser.add_argument("--json", help="write the rows to this file")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     barrier = BarrierConfig(d_s=0.075, gamma=args.gamma, margin=args.margin, barrier=args.barrier,
                             braking_fraction=args.braking_fraction)
     rows = []

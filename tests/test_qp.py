@@ -17,6 +17,11 @@ of the feasibility boundary the two may disagree. A disagreement is accepted onl
 ``BAND[dtype] * (1 + ||u_hat|| + a_max)``: an instance we flag infeasible while the reference
 solves it needs a relaxation ``t <= band``; an instance we solve while the reference calls it
 infeasible needs our action to violate the (float64, normalised) instance by at most the band.
+
+Accuracy limit of qp.py found here: accepting candidates feasible within the tolerance bounds the
+error near two rows at an angle ``a`` only by ``tol / a`` (``~5e-6`` at ``a = 1e-3``): the seeded
+"near_parallel" sweep measures 5.7e-7. (float32 inputs are solved in float64 since near-parallel
+rows cancelled catastrophically in float32.)
 """
 
 from __future__ import annotations
@@ -44,11 +49,6 @@ BAND = {F64: 1e-8, F32: 1e-4}
 REFERENCE_SOLVER = {"norm": "clarabel", "box": "daqp"}
 CASES = ("feasible", "single", "near_parallel", "many", "through_nominal", "infeasible")
 N_INSTANCES = {2: 10_000, 3: 1_000}
-#: float32 cases whose 1e-4 bound qp.py misses (see ``Float32Conditioning``)
-KNOWN_F32_INACCURATE = {("norm", "near_parallel", 2), ("norm", "near_parallel", 3),
-                        ("box", "near_parallel", 2), ("box", "near_parallel", 3),
-                        ("norm", "many", 2), ("norm", "many", 3), ("box", "many", 2),
-                        ("box", "many", 3), ("norm", "through_nominal", 2)}
 HYPOTHESIS = settings(max_examples=60, deadline=None,
                       suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 
@@ -63,27 +63,8 @@ def _one_thread():
     torch.set_num_threads(threads)
 
 
-class Float32Conditioning(AssertionError):
-    """Known qp.py defect (reported): in float32, the closed form of an active set whose rows are
-    near-parallel (or near-anti-parallel) goes through the Gram adjugate, ``lambda = adj(A_S
-    A_S^T) (A_S u_hat - b_S) / det`` with ``det ~ angle^2``: multipliers ``~ |residual| /
-    angle^2`` cancel in ``u_hat - A_S^T lambda``, the vertex comes out ``~eps32 |residual| /
-    angle^2`` off (1e-3 at angle 1e-2) and fails the feasibility test, so a farther candidate
-    wins: errors up to 1e-2 (Euclidean bound) and O(a_max) (box: a box corner wins). Solving a
-    float32 instance in float64 gives <= 2e-5 here. Raised instead of AssertionError so that the
-    strict xfail below catches this failure only."""
-
-
-def _xfail_known(bound: str, case: str, d: int, dtype: torch.dtype):
-    if dtype == F32 and (bound, case, d) in KNOWN_F32_INACCURATE:
-        return [pytest.mark.xfail(raises=Float32Conditioning, strict=True,
-                                  reason="float32 near-parallel rows: reported qp.py defect")]
-    return []
-
-
 REFERENCE_PARAMS = [
-    pytest.param(bound, case, d, dtype, id=f"{bound}-{case}-d{d}-{str(dtype)[-7:]}",
-                 marks=_xfail_known(bound, case, d, dtype))
+    pytest.param(bound, case, d, dtype, id=f"{bound}-{case}-d{d}-{str(dtype)[-7:]}")
     for bound in ("norm", "box") for case in CASES for d in (2, 3) for dtype in (F64, F32)
 ]
 
@@ -206,6 +187,9 @@ def _torch(*arrays: np.ndarray, dtype: torch.dtype = F64) -> list[torch.Tensor]:
 
 @pytest.mark.parametrize(("bound", "case", "d", "dtype"), REFERENCE_PARAMS)
 def test_against_reference(bound: str, case: str, d: int, dtype: torch.dtype) -> None:
+    """Finite actions; feasibility flags agree with the reference outside the band; relaxation
+    ``> 0`` exactly on flagged instances; max abs error ``<= ERR[dtype]`` where the reference is
+    feasible; "feasible" returns ``u_hat`` bit-for-bit, "infeasible" is flagged throughout."""
     inst = reference_case(case, bound, d)
     u, A, b, a_max = _torch(inst.u_hat, inst.A, inst.b, inst.a_max, dtype=dtype)
     start = time.perf_counter()
@@ -248,8 +232,7 @@ def test_against_reference(bound: str, case: str, d: int, dtype: torch.dtype) ->
     else:
         assert inst.feasible.mean() > 0.5  # the case tests solutions, not the fallback
     if err.max() > ERR[dtype]:
-        known = dtype == F32 and (bound, case, d) in KNOWN_F32_INACCURATE
-        raise (Float32Conditioning if known else AssertionError)(
+        raise AssertionError(
             f"{(err > ERR[dtype]).sum()} instances above {ERR[dtype]}; worst {worst}: "
             f"u_hat={inst.u_hat[worst].tolist()} A={inst.A[worst].tolist()} "
             f"b={inst.b[worst].tolist()} a_max={inst.a_max[worst]}: ours={action[worst]} "

@@ -124,9 +124,9 @@ def _candidates(
     return u, exists
 
 
-def _tolerance(u_hat: Tensor, radius: Tensor) -> Tensor:
+def _tolerance(u_hat: Tensor, radius: Tensor, unit: float) -> Tensor:
     finite_r = torch.where(torch.isinf(radius), 0, radius)
-    return _TOL[u_hat.dtype] * (1 + u_hat.norm(dim=-1) + finite_r)
+    return unit * (1 + u_hat.norm(dim=-1) + finite_r)
 
 
 def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor) -> Tensor:
@@ -135,7 +135,7 @@ def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor) -
     return rows_ok & (u.norm(dim=-1) <= radius + tol)
 
 
-def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, with_norm: bool):
+def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, with_norm: bool, unit: float):
     """Nearest feasible candidate's active set per instance (call without autograd).
 
     ``u_hat`` ``[N, d]``, ``A`` ``[N, k, d]`` unit rows (ignored rows are ``0 u <= 1``),
@@ -154,7 +154,7 @@ def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, with_norm: bool
         norm_flag,
         radius.unsqueeze(-1),
     )
-    tol = _tolerance(u_hat, radius).unsqueeze(-1)
+    tol = _tolerance(u_hat, radius, unit).unsqueeze(-1)
     rows_ok = torch.ones_like(exists)
     for j in range(k):  # one row at a time keeps every tensor [N, C]
         value = sum(u[i] * A[:, j, i].unsqueeze(-1) for i in range(d))
@@ -167,7 +167,7 @@ def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, with_norm: bool
 
 
 def _least_violation(
-    A: Tensor, b: Tensor, radius: Tensor, with_norm: bool, lin: Tensor
+    A: Tensor, b: Tensor, radius: Tensor, with_norm: bool, lin: Tensor, unit: float
 ) -> Tensor:
     """Smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is feasible (bisection).
 
@@ -178,13 +178,13 @@ def _least_violation(
     zero = torch.zeros(A.shape[0], A.shape[-1], dtype=A.dtype, device=A.device)
     for _ in range(40 if A.dtype == torch.float64 else 24):
         mid = (lo + hi) / 2
-        ok = _search(zero, A, b + mid.unsqueeze(-1) * lin, radius, with_norm)[2]
+        ok = _search(zero, A, b + mid.unsqueeze(-1) * lin, radius, with_norm, unit)[2]
         hi, lo = torch.where(ok, mid, hi), torch.where(ok, lo, mid)
     # the test above accepts points violating by up to its tolerance, so ``hi`` may undercut the
     # exact minimum by that much; the relaxed set can then be empty for the exact candidates of
     # another ``u_hat`` (e.g. a tangent point of the sphere with rho^2 < 0). Two tolerances more
     # make it non-empty with interior, so the final search always finds its projection.
-    return hi + 2 * _tolerance(zero, radius)
+    return hi + 2 * _tolerance(zero, radius, unit)
 
 
 def solve_safety_qp(
@@ -199,7 +199,8 @@ def solve_safety_qp(
     """Solve eq. 9 exactly for every instance of a batch.
 
     Args:
-        u_hat: ``[*B, d]`` nominal actions, ``d`` = 2 or 3, float32 or float64.
+        u_hat: ``[*B, d]`` nominal actions, ``d`` = 2 or 3, float32 or float64 (both solved in
+            float64; the result has the input's dtype).
         A: ``[*B, k, d]`` constraint rows (``k`` may be 0).
         b: ``[*B, k]`` right-hand sides.
         row_mask: ``[*B, k]`` bool, ``False`` rows are ignored (padding). Rows with a zero normal
@@ -228,6 +229,10 @@ def solve_safety_qp(
     radius = torch.as_tensor(a_max, dtype=u_hat.dtype, device=u_hat.device).expand(batch)
     if (radius <= 0).any():
         raise ValueError("a_max must be > 0")
+    # float32 instances are solved in float64: the closed form of two near-parallel rows divides
+    # by det ~ angle^2 and cancels catastrophically in float32 (1e-2 errors at angle 1e-2)
+    out_dtype, nominal_tol, unit = u_hat.dtype, _TOL[u_hat.dtype], _TOL[torch.float64]
+    u_hat, A, b, radius = (x.to(torch.float64) for x in (u_hat, A, b, radius))
 
     # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1
     norm = A.norm(dim=-1)
@@ -254,16 +259,19 @@ def solve_safety_qp(
     with torch.no_grad():
         u0, A0, b0, r0 = (x.detach() for x in (u_flat, A_flat, b_flat, r_flat))
         # minimal interference: a nominal action that satisfies everything is returned as is
-        todo = (~_is_feasible(u0, A0, b0, r0, _tolerance(u0, r0))).nonzero().squeeze(-1)
+        # (a float32 nominal is judged at float32 precision, the search then at float64's)
+        tol = _tolerance(u0, r0, nominal_tol)
+        todo = (~_is_feasible(u0, A0, b0, r0, tol)).nonzero().squeeze(-1)
         step = max(1, chunk_size // len(_active_sets(k, d, with_norm)[0]))
         for chunk in todo.split(step):
             sets[chunk], on_sphere[chunk], found[chunk] = _search(
-                u0[chunk], A0[chunk], b0[chunk], r0[chunk], with_norm)
+                u0[chunk], A0[chunk], b0[chunk], r0[chunk], with_norm, unit)
         bad = (~found).nonzero().squeeze(-1)
         if len(bad):
-            relax[bad] = _least_violation(A0[bad], b0[bad], r0[bad], with_norm, lin)
+            relax[bad] = _least_violation(A0[bad], b0[bad], r0[bad], with_norm, lin, unit)
             sets[bad], on_sphere[bad], _ = _search(
-                u0[bad], A0[bad], b0[bad] + relax[bad].unsqueeze(-1) * lin, r0[bad], with_norm)
+                u0[bad], A0[bad], b0[bad] + relax[bad].unsqueeze(-1) * lin, r0[bad], with_norm,
+                unit)
 
     # differentiable closed form of the winning active set, component-first
     A_ext = torch.cat([A_flat, A_flat.new_zeros(N, 1, d)], 1)
@@ -272,9 +280,9 @@ def solve_safety_qp(
     u, _ = _candidates(u_flat.T, A_ext[rows, sets].permute(1, 2, 0), b_ext[rows, sets].T,
                        (sets == k).T, on_sphere, r_flat)
     return QPSolution(
-        action=u.T.reshape(*batch, d),
+        action=u.T.reshape(*batch, d).to(out_dtype),
         infeasible=(~found).reshape(batch),
         active_rows=(sets < k).sum(-1).reshape(batch),
         norm_active=on_sphere.reshape(batch),
-        relaxation=relax.reshape(batch),
+        relaxation=relax.reshape(batch).to(out_dtype),
     )
