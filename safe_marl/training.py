@@ -84,7 +84,8 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                         experiment_name="train")
     keys = _replay_keys(cfg)
     csv_path = run_dir / EPISODES_CSV
-    csv_file = open(csv_path, "a", newline="")  # noqa: SIM115 (closed in finally)
+    # a resumed run appends to its table; a fresh run starts one
+    csv_file = open(csv_path, "a" if cfg.resume else "w", newline="")  # noqa: SIM115
     writer = None
     episode, collisions, t0 = start_episode, 0, time.perf_counter()
     bar = tqdm(total=cfg.train.episodes, initial=start_episode, desc="episodes", unit="ep")
@@ -105,7 +106,10 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
 
             if cfg.shield.enabled and cfg.shield.learn_from == "safe":
                 batch.set(("agents", "action"), batch.get(("next", "agents", "shield_action")))
-            replay.extend(batch.reshape(-1).select(*keys))
+            transitions = batch.reshape(-1).select(*keys)
+            reward_key = ("next", "agents", "reward")
+            transitions.set(reward_key, transitions.get(reward_key) * cfg.algorithm.reward_scale)
+            replay.extend(transitions)
             for _ in range(cfg.algorithm.updates_per_batch):
                 losses = algo.loss(replay.sample())
                 (losses["loss_actor"] + losses["loss_value"]).backward()

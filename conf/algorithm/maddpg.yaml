@@ -14,3 +14,4 @@ max_grad_norm: 0.5      # openai/maddpg
 sigma_init: 0.9         # TorchRL's MADDPG example
 sigma_end: 0.1
 anneal_frames: 200000
+reward_scale: 0.01        # patrol rewards ~200 per step: O(1) TD targets under the 0.5 clip

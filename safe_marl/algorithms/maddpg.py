@@ -40,12 +40,15 @@ class MADDPGConfig:
     buffer_size: int = 1_000_000  # openai/maddpg
     updates_per_batch: int = 50  # gradient steps per collected batch of episodes
     max_grad_norm: float = 0.5  # openai/maddpg clips at 0.5
+    #: rewards are multiplied by this before the loss: the patrol task pays ~200 per agent-step,
+    #: and TD targets of ~4,000 under a gradient clip of 0.5 barely move the networks
+    reward_scale: float = 0.01
     sigma_init: float = 0.9  # TorchRL MADDPG example: annealed Gaussian noise
     sigma_end: float = 0.1
     anneal_frames: int = 200_000
 
     def __post_init__(self) -> None:
-        for name in ("lr", "gamma", "tau", "max_grad_norm", "sigma_init"):
+        for name in ("lr", "gamma", "tau", "max_grad_norm", "sigma_init", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"algorithm.{name} must be > 0, got {getattr(self, name)}")
         if not self.gamma < 1 or not self.tau <= 1:
