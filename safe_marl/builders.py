@@ -1,18 +1,29 @@
-"""Build the environments a run needs from its config."""
+"""Build the environments and safety layers a run needs from its config."""
 
 from __future__ import annotations
 
+from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase, TransformedEnv
 
 from safe_marl.config import ShieldConfig
 from safe_marl.envs import PatrolConfig, PatrolEnv
-from safe_marl.safety import CBFSafetyFilter, CBFShield
+from safe_marl.safety import CBFSafetyFilter, CBFShield, make_safety_module
+
+#: the neighbours' accelerations ``cooperation="observed"`` reads: last step's applied ones
+NEIGHBOUR_ACCELERATION = ("agents", "applied_acceleration")
 
 
 def make_safety_filter(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> CBFSafetyFilter:
     """The patrol task's CBF filter: its agents, walls and action bound."""
+    if shield_cfg.bound != "norm":
+        raise ValueError("shield.bound must be 'norm' for PatrolEnv: the env scales every action "
+                         "onto ||a|| <= a_max, which would move a box-bounded safe action")
     return CBFSafetyFilter(env_cfg.agent_radius, env_cfg.a_max, shield_cfg.barrier,
                            env_cfg.arena_half_size, bound=shield_cfg.bound)
+
+
+def _neighbour_key(shield_cfg: ShieldConfig) -> tuple[str, str] | None:
+    return NEIGHBOUR_ACCELERATION if shield_cfg.barrier.cooperation == "observed" else None
 
 
 def make_env(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, num_envs: int, seed: int,
@@ -21,4 +32,13 @@ def make_env(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, num_envs: int, see
     env = PatrolEnv(num_envs=num_envs, config=env_cfg, device=device, seed=seed)
     if not shield_cfg.enabled:
         return env
-    return TransformedEnv(env, CBFShield(make_safety_filter(env_cfg, shield_cfg)))
+    shield = CBFShield(make_safety_filter(env_cfg, shield_cfg),
+                       neighbour_acceleration_key=_neighbour_key(shield_cfg))
+    return TransformedEnv(env, shield)
+
+
+def make_differentiable_shield(env_cfg: PatrolConfig, shield_cfg: ShieldConfig
+                               ) -> TensorDictModule:
+    """The same safety layer as a differentiable ``TensorDictModule`` for the actor loss."""
+    return make_safety_module(make_safety_filter(env_cfg, shield_cfg),
+                              neighbour_acceleration_key=_neighbour_key(shield_cfg))

@@ -5,10 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
 
 from safe_marl.algorithms.maddpg import MADDPGConfig
 from safe_marl.envs.config import PatrolConfig
-from safe_marl.safety.constraints import BarrierConfig
+from safe_marl.safety.constraints import BarrierConfig, sampled_data_margin
 
 
 @dataclass
@@ -27,6 +28,9 @@ class ShieldConfig:
         if self.learn_from not in ("safe", "nominal"):
             raise ValueError(f"shield.learn_from must be 'safe' or 'nominal', got "
                              f"{self.learn_from!r}")
+        if self.learn_from == "nominal" and self.differentiable:
+            raise ValueError("shield.learn_from=nominal with shield.differentiable=true would fit "
+                             "the critic on nominal actions but train the actor at safe ones")
         if self.bound not in ("norm", "box"):
             raise ValueError(f"shield.bound must be 'norm' or 'box', got {self.bound!r}")
 
@@ -61,11 +65,11 @@ class TrainConfig:
 
 @dataclass
 class LoggerConfig:
-    backend: str = "csv"  # any torchrl.record.loggers.get_logger type: csv, tensorboard, wandb
+    backend: str = "csv"  # a torchrl.record.loggers.get_logger type: csv, tensorboard, wandb
 
     def __post_init__(self) -> None:
-        if self.backend not in ("csv", "tensorboard", "wandb", "mlflow"):
-            raise ValueError(f"logger.backend must be csv, tensorboard, wandb or mlflow, got "
+        if self.backend not in ("csv", "tensorboard", "wandb"):
+            raise ValueError(f"logger.backend must be csv, tensorboard or wandb, got "
                              f"{self.backend!r}")
 
 
@@ -93,5 +97,8 @@ class Config:
 
 
 def register_configs() -> None:
-    """Register the schema as ``schema`` so ``conf/config.yaml`` can extend it."""
+    """Register the schema as ``schema`` so ``conf/config.yaml`` can extend it, and the
+    ``sampled_data_margin`` resolver the shield config uses to follow ``env.a_max``/``env.dt``."""
     ConfigStore.instance().store(name="schema", node=Config)
+    if not OmegaConf.has_resolver("sampled_data_margin"):
+        OmegaConf.register_new_resolver("sampled_data_margin", sampled_data_margin)

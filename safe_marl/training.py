@@ -6,10 +6,12 @@ from __future__ import annotations
 import csv
 import os
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -17,10 +19,9 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from safe_marl.algorithms import make_maddpg
-from safe_marl.builders import make_env, make_safety_filter
+from safe_marl.builders import make_differentiable_shield, make_env
 from safe_marl.config import Config
 from safe_marl.metrics import episode_stats
-from safe_marl.safety import make_safety_module
 
 CHECKPOINT = "checkpoint.pt"
 EPISODES_CSV = "episodes.csv"
@@ -33,15 +34,38 @@ def save_atomically(obj: object, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _replay_keys(cfg: Config) -> list:
-    keys = [("agents", "observation"), ("agents", "action")]
-    if cfg.shield.enabled and cfg.shield.differentiable:  # the safety layer needs the state
-        keys += [("agents", "position"), ("agents", "velocity"), "obstacles"]
-    nxt = [("next", *(k if isinstance(k, tuple) else (k,))) for k in keys[:1] + keys[2:]]
-    return keys + nxt + [("next", "agents", k) for k in ("reward", "done", "terminated")]
+def _replay_keys(cfg: Config) -> list[NestedKey]:
+    """What a transition keeps: observations, action, reward, done flags, and the safety state
+    when the loss differentiates through the safety layer."""
+    state: list[tuple[str, str]] = [("agents", "observation")]
+    if cfg.shield.enabled and cfg.shield.differentiable:
+        state += [("agents", "position"), ("agents", "velocity"), ("obstacles", "position"),
+                  ("obstacles", "radius")]
+        if cfg.shield.barrier.cooperation == "observed":
+            state.append(("agents", "applied_acceleration"))
+    return [*state, ("agents", "action"), *(("next", *key) for key in state),
+            *(("next", "agents", k) for k in ("reward", "done", "terminated"))]
 
 
-def evaluate(cfg: Config, policy, episodes: int, seed: int) -> tuple[dict, TensorDictBase]:
+def _fingerprint(cfg: Config) -> dict:
+    """The settings a resumed run must share with its checkpoint (not its length or schedule)."""
+    return {k: v for k, v in asdict(cfg).items() if k not in ("train", "resume", "logger")} | {
+        "num_envs": cfg.train.num_envs}
+
+
+def _truncate_table(path: Path, episodes: int) -> None:
+    """Keep the rows of the first ``episodes`` episodes: those written after the checkpoint
+    are collected again."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["episode"])
+        writer.writeheader()
+        writer.writerows(r for r in rows if int(r["episode"]) < episodes)
+
+
+def evaluate(cfg: Config, policy: TensorDictModuleBase, episodes: int, seed: int
+             ) -> tuple[dict[str, float], TensorDictBase]:
     """Deterministic-policy episodes on separate seeded envs; returns stats and trajectories."""
     env = make_env(cfg.env, cfg.shield, episodes, seed, cfg.device)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -57,12 +81,19 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     env = make_env(cfg.env, cfg.shield, cfg.train.num_envs, cfg.seed, cfg.device)
     safety = None
     if cfg.shield.enabled and cfg.shield.differentiable:
-        safety = make_safety_module(make_safety_filter(cfg.env, cfg.shield))
+        safety = make_differentiable_shield(cfg.env, cfg.shield)
     algo = make_maddpg(env, cfg.algorithm, safety)
 
-    start_episode = 0
+    start_episode, collisions = 0, 0
+    fingerprint = _fingerprint(cfg)
     if cfg.resume:
         state = torch.load(Path(cfg.resume) / CHECKPOINT, weights_only=False)
+        if state["config"] != fingerprint:
+            changed = sorted(k for k in fingerprint if state["config"].get(k) != fingerprint[k])
+            raise ValueError(f"resume={cfg.resume}: the run was made with other settings for "
+                             f"{changed}; repeat its overrides (see .hydra/overrides.yaml)")
+        collisions = state["collision_episodes"]
+        _truncate_table(run_dir / EPISODES_CSV, state["episodes"])
         algo.loss.load_state_dict(state["loss"])
         algo.explore.load_state_dict(state["explore"])
         algo.optimiser.load_state_dict(state["optimiser"])
@@ -87,7 +118,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     # a resumed run appends to its table; a fresh run starts one
     csv_file = open(csv_path, "a" if cfg.resume else "w", newline="")  # noqa: SIM115
     writer = None
-    episode, collisions, t0 = start_episode, 0, time.perf_counter()
+    episode, t0 = start_episode, time.perf_counter()
     bar = tqdm(total=cfg.train.episodes, initial=start_episode, desc="episodes", unit="ep")
     try:
         for batch in collector:
@@ -134,11 +165,12 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                 ev, _ = evaluate(cfg, algo.policy, cfg.train.eval_episodes, cfg.seed + 10_000)
                 for key, value in ev.items():
                     logger.log_scalar(f"eval/{key}", value, step=episode)
-            if cfg.train.checkpoint_every and (episode % cfg.train.checkpoint_every < take
-                                               or episode >= cfg.train.episodes):
+            if episode >= cfg.train.episodes or (
+                    cfg.train.checkpoint_every and episode % cfg.train.checkpoint_every < take):
                 save_atomically({"loss": algo.loss.state_dict(),
                                  "explore": algo.explore.state_dict(),
                                  "optimiser": algo.optimiser.state_dict(), "episodes": episode,
+                                 "collision_episodes": collisions, "config": fingerprint,
                                  "torch_rng": torch.get_rng_state()}, run_dir / CHECKPOINT)
             if episode >= cfg.train.episodes:
                 break

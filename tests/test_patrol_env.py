@@ -1,4 +1,4 @@
-"""Behaviour of ``safe_marl.envs.PatrolEnv`` pinned by hand-computed values (DESIGN.md §2-3).
+"""Behaviour of ``safe_marl.envs.PatrolEnv`` pinned by hand-computed values (README).
 
 Conventions used throughout: agent radius r = 0.05, obstacle radius R = 0.15, d_s = 0.075,
 d_c = 0.05, dt = 0.1, a_max = 1 (the defaults). A "gap" is the surface-to-surface distance, so

@@ -9,6 +9,7 @@ from torchrl.envs import Compose, ParallelEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from safe_marl.envs import PatrolEnv
+from safe_marl.envs.physics import clip_to_norm
 from safe_marl.safety import BarrierConfig, CBFSafetyFilter, CBFShield, make_safety_module
 from safe_marl.safety.barriers import pair_barrier, wall_barrier
 from safe_marl.safety.constraints import collision_rows
@@ -111,9 +112,10 @@ def test_specs_and_recorded_entries():
     nxt = td["next", "agents"]
     torch.testing.assert_close(nxt["shield_nominal_action"], td["agents", "action"])
     torch.testing.assert_close(nxt["shield_action"], nxt["applied_acceleration"])
-    moved = (nxt["shield_action"] - nxt["shield_nominal_action"]).norm(dim=-1, keepdim=True)
+    bounded = clip_to_norm(nxt["shield_nominal_action"], 1.0)  # the bound comes first
+    moved = (nxt["shield_action"] - bounded).norm(dim=-1, keepdim=True)
     torch.testing.assert_close(moved, nxt["shield_correction"], atol=1e-5, rtol=1e-5)
-    assert torch.equal(nxt["shield_intervened"], moved > 1e-6 * (1 + td["agents", "action"].norm(
+    assert torch.equal(nxt["shield_intervened"], moved > 1e-6 * (1 + bounded.norm(
         dim=-1, keepdim=True)))
 
 

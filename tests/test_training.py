@@ -41,11 +41,24 @@ def test_train_end_to_end_then_resume(tmp_path, experiment):
     assert (tmp_path / "final_eval.pt").exists() and (tmp_path / "summary.json").exists()
     assert (tmp_path / ".hydra" / "config.yaml").exists()
 
+    # a crash after the checkpoint left rows the resumed run collects again: they are replaced
+    with open(tmp_path / "episodes.csv", "a", newline="") as f:
+        csv.DictWriter(f, fieldnames=list(rows[0])).writerow({**rows[-1], "episode": 6})
+    other = "patrol_maddpg" if experiment == "patrol_cbf" else "patrol_cbf"
+    refused = run(tmp_path / "refused", f"+experiment={other}", *TINY, f"resume={tmp_path}")
+    assert refused.returncode != 0 and "resume=" in refused.stderr
     resumed = run(tmp_path / "resume_hydra", f"+experiment={experiment}", *TINY,
                   "train.episodes=9", f"resume={tmp_path}")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert [int(r["episode"]) for r in episodes(tmp_path)] == list(range(9))
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["episodes"] == 9
+
+
+def test_differentiable_shield_with_observed_cooperation(tmp_path):
+    out = run(tmp_path, "+experiment=patrol_cbf", *TINY, "shield.differentiable=true",
+              "shield.barrier.cooperation=observed")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert all(float(r["collision"]) == 0 for r in episodes(tmp_path))
 
 
 def test_same_seed_same_metrics(tmp_path):
@@ -61,6 +74,7 @@ def test_same_seed_same_metrics(tmp_path):
     ("algorithm.lr=-0.1", "algorithm.lr"),
     ("env.d_s=-0.1", "d_s"),
     ("shield.learn_from=foo", "learn_from"),
+    ("shield.bound=box", "shield.bound"),
 ])
 def test_invalid_config_fails_fast(tmp_path, override, message):
     out = run(tmp_path, "+experiment=patrol_cbf", override)

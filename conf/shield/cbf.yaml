@@ -1,10 +1,13 @@
 # Decentralized multiple CBFs (eq. 8) solved by the exact batched QP (eq. 9).
 enabled: true
 bound: norm
+learn_from: safe          # Algorithm 1: the critic learns from the applied (safe) action
+differentiable: false     # true: the actor loss differentiates through the safety layer
 barrier:
   d_s: ${env.d_s}
-  gamma: 1.0            # Gamma of dB/dt <= Gamma / B (eq. 7)
-  barrier: inverse      # the paper's B = 1/h; "linear" for dh/dt >= -gamma h
-  margin: 0.02          # sampled-data margin 2 a_max dt^2 (README, "Discrete time")
-  braking_fraction: 0.5 # share of a_max each barrier may use for braking
-  cooperation: split    # Wang-Ames-Egerstedt responsibility split; "observed" uses a_b
+  gamma: 1.0              # Gamma of dB/dt <= Gamma / B (eq. 7)
+  barrier: inverse        # the paper's B = 1/h; "linear" for dh/dt >= -gamma h
+  margin: ${sampled_data_margin:${env.a_max},${env.dt}}  # 2 a_max dt^2 (README, "Discrete time")
+  braking_fraction: 0.5   # share of a_max each barrier may use for braking
+  cooperation: split      # Wang-Ames-Egerstedt responsibility split; "observed" uses a_b
+  sensing_radius: ${env.sensing_radius}

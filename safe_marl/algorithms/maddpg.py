@@ -73,7 +73,7 @@ class MADDPG:
 
 def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None = None
                 ) -> MADDPG:
-    """Assemble MADDPG for ``env`` (the ``"agents"`` group of DESIGN.md §2).
+    """Assemble MADDPG for ``env`` (its ``"agents"`` group, README "The patrol task").
 
     Args:
         safety_module: if given (a :func:`~safe_marl.safety.make_safety_module`), the *loss*

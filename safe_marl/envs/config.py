@@ -11,7 +11,7 @@ class PatrolConfig:
     """The patrol task of the paper's Section V.
 
     Defaults follow the paper where it gives a value (side-2 square wall, 2 agents, 3 obstacles,
-    5 check-in points, ``a_max = 1``, ``d_s = 0.075``, ``d_c = 0.05``) and DESIGN.md §3 where it
+    5 check-in points, ``a_max = 1``, ``d_s = 0.075``, ``d_c = 0.05``) and the design notes where it
     does not (``dt = 0.1``, 100-step episodes, a sensing radius covering the whole arena so that
     all 4 other entities are "nearby", which gives the paper's ~40,000 total reward).
     """

@@ -14,7 +14,7 @@ GROUP = "agents"
 
 
 class PatrolEnv(EnvBase):
-    """Batched patrol task (paper, Section V) with the data contract of DESIGN.md §2.
+    """Batched patrol task (paper, Section V), data contract in the README ("The patrol task").
 
     ``batch_size = [num_envs]``; per-agent entries live in the ``"agents"`` group. Dynamics are
     the exact zero-order-hold double integrator. Actions longer than ``a_max`` are scaled radially
@@ -139,11 +139,12 @@ class PatrolEnv(EnvBase):
             if cfg.random_obstacles:
                 # gap > clearance + r to check-in discs (radius d_c): an agent within d_c of a
                 # check-in point clears every obstacle by > clearance. (+2r jammed 6 obstacles.)
-                no_blockers = self.checkin_points.expand(count, *self.checkin_points.shape)
+                checkin_blockers = self.checkin_points.expand(count, *self.checkin_points.shape)
                 self.obstacle_position[mask] = patrol_task.sample_clear_points(
                     self.generator, count, cfg.n_obstacles, cfg.obstacle_radius,
                     clearance + cfg.agent_radius, cfg.arena_half_size,
-                    no_blockers, torch.full(no_blockers.shape[:-1], cfg.d_c, device=self.device),
+                    checkin_blockers,
+                    torch.full(checkin_blockers.shape[:-1], cfg.d_c, device=self.device),
                 )
             obstacles_p, obstacles_r = self.obstacle_position[mask], self.obstacle_radius[mask]
             self.position[mask] = patrol_task.sample_clear_points(
@@ -164,14 +165,15 @@ class PatrolEnv(EnvBase):
             out.set((GROUP, k), agent_false.clone())
         return out
 
-    def _new_targets(self, mask: torch.Tensor, obstacles_p, obstacles_r) -> torch.Tensor:
+    def _new_targets(self, mask: torch.Tensor, obstacles_p: torch.Tensor,
+                     obstacles_r: torch.Tensor) -> torch.Tensor:
         """Current check-in point for Patrolman II, a fresh random waypoint for Patrolman I."""
         cfg = self.config
         count = int(mask.sum())
         waypoints = patrol_task.sample_clear_points(
             self.generator, count, cfg.n_agents, cfg.d_c, cfg.agent_radius + cfg.d_s,
             cfg.arena_half_size - cfg.agent_radius, obstacles_p, obstacles_r,
-        ) if count else self.target[mask]
+        )
         checkins = self.checkin_points[self.checkin_index[mask] % len(self.checkin_points)]
         return torch.where(self.is_checkin_agent.unsqueeze(-1), checkins, waypoints)
 

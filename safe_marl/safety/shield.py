@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import Transform
 
+from safe_marl.envs.physics import clip_to_norm
 from safe_marl.safety.constraints import BarrierConfig, collision_rows
 from safe_marl.safety.qp import solve_safety_qp
 
@@ -77,7 +78,11 @@ class CBFSafetyFilter(nn.Module):
         obstacle_radius: Tensor | None = None,
         neighbour_acceleration: Tensor | None = None,
     ) -> tuple[Tensor, ...]:
-        """Safe actions ``[*B, n, d]`` and the :data:`DIAGNOSTICS`, each ``[*B, n, 1]``."""
+        """Safe actions ``[*B, n, d]`` and the :data:`DIAGNOSTICS`, each ``[*B, n, 1]``.
+
+        The nominal action is first brought within the action bound (radially for ``"norm"``,
+        as :class:`~safe_marl.envs.PatrolEnv` does); corrections are measured from there.
+        """
         if action.shape != position.shape or velocity.shape != position.shape:
             raise ValueError(f"action, position and velocity must share shape [*B, n, d]; got "
                              f"{tuple(action.shape)}, {tuple(position.shape)}, "
@@ -90,7 +95,10 @@ class CBFSafetyFilter(nn.Module):
         )
         if self.drag:
             b = b + self.drag * (A * velocity.unsqueeze(-2)).sum(-1)
+        # the bound first, as the env applies it: "intervened" then means a barrier acted
         nominal = action.to(dtype)
+        nominal = (clip_to_norm(nominal, self.a_max) if self.bound == "norm"
+                   else nominal.clamp(-self.a_max, self.a_max))
         sol = solve_safety_qp(nominal, self.action_scale * A, b, mask, self.a_max, self.bound)
         correction = (sol.action - nominal).norm(dim=-1, keepdim=True)
         intervened = correction > 1e-6 * (1 + nominal.norm(dim=-1, keepdim=True))
@@ -159,7 +167,7 @@ class CBFShield(Transform):
         obstacle_radius_key: NestedKey | None = ("obstacles", "radius"),
         neighbour_acceleration_key: NestedKey | None = None,
     ) -> None:
-        # lists, not bare tuples: a tuple key would be split into several keys (DESIGN.md §7)
+        # lists, not bare tuples: a tuple key would be split into several keys
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key],
                          out_keys_inv=[action_key])
         self.action_key = action_key
