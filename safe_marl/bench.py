@@ -39,7 +39,8 @@ def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 1) -> f
     return statistics.median(times)
 
 
-def random_instances(batch: int, rows: int, dtype: torch.dtype, seed: int = 0):
+def random_instances(batch: int, rows: int, dtype: torch.dtype, seed: int = 0
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Feasible shield-like QPs: nominal actions around the bound, rows cutting some off
     (the infeasible fallback is rare in the shield and costs a bisection; not timed here)."""
     g = torch.Generator().manual_seed(seed)

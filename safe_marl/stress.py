@@ -16,11 +16,12 @@ import time
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import EnvBase, TransformedEnv
 
-from safe_marl.envs import PatrolEnv
+from safe_marl.builders import make_env
+from safe_marl.config import ShieldConfig
+from safe_marl.envs import PatrolConfig
 from safe_marl.envs.physics import clip_to_norm
-from safe_marl.safety import BarrierConfig, CBFSafetyFilter, CBFShield
+from safe_marl.safety import BarrierConfig
 
 
 def nearest_entity_policy(td: TensorDictBase, a_max: float) -> torch.Tensor:
@@ -46,22 +47,12 @@ def random_policy(td: TensorDictBase, a_max: float, generator: torch.Generator) 
     return a_max * radius * a / a.norm(dim=-1, keepdim=True)
 
 
-def make_env(n_agents: int, num_envs: int, shield: bool, barrier: BarrierConfig, seed: int
-             ) -> EnvBase:
-    env = PatrolEnv(num_envs=num_envs, n_agents=n_agents, checkin_agents=[n_agents - 1],
-                    random_obstacles=True, seed=seed)
-    if not shield:
-        return env
-    cfg = env.config
-    safety = CBFSafetyFilter(cfg.agent_radius, cfg.a_max, barrier, cfg.arena_half_size)
-    return TransformedEnv(env, CBFShield(safety))
-
-
 def measure(n_agents: int, policy: str, shield: bool, agent_steps: int, barrier: BarrierConfig,
             num_envs: int = 512, seed: int = 0) -> dict:
     """Run episodes until ``agent_steps`` agent-steps; count violating agent-steps by kind."""
-    env = make_env(n_agents, num_envs, shield, barrier, seed)
-    a_max = env.config.a_max if not shield else env.base_env.config.a_max
+    env_cfg = PatrolConfig(n_agents=n_agents, checkin_agents=[n_agents - 1], random_obstacles=True)
+    env = make_env(env_cfg, ShieldConfig(enabled=shield, barrier=barrier), num_envs, seed)
+    a_max = env_cfg.a_max
     generator = torch.Generator().manual_seed(seed)
     totals = dict(agent_agent=0, agent_obstacle=0, agent_wall=0, infeasible=0, out_of_domain=0,
                   intervened=0)

@@ -246,7 +246,9 @@ class PatrolEnv(EnvBase):
             physics.wall_gaps(self.position, cfg.agent_radius, cfg.arena_half_size),
         )
 
-    def _observe(self, acceleration: torch.Tensor, gaps=None) -> TensorDictBase:
+    def _observe(self, acceleration: torch.Tensor,
+                 gaps: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+                 ) -> TensorDictBase:
         cfg = self.config
         gap_agents, gap_obstacles, gap_walls = self._gaps() if gaps is None else gaps
         hit_agent, hit_obstacle, hit_wall, pairs = physics.violations(

@@ -6,7 +6,6 @@ values and the env's tensordicts, so both share the exact same dynamics, rewards
 
 from __future__ import annotations
 
-import secrets
 from typing import Any
 
 import gymnasium
@@ -59,9 +58,6 @@ class PatrolParallelEnv(ParallelEnv):
             raise ValueError(f"unknown render_mode {render_mode!r}; expected None or one of "
                              f"{self.metadata['render_modes']}")
         self.render_mode = render_mode
-        # PatrolEnv(seed=None) reseeds torch's *global* RNG (torch.seed()); a private seed from
-        # OS entropy keeps the caller's torch.manual_seed intact.
-        overrides.setdefault("seed", secrets.randbits(63))
         self._env = PatrolEnv(num_envs=1, config=config, **overrides)
         self.config = cfg = self._env.config
         self.possible_agents = [f"{AGENT_PREFIX}_{i}" for i in range(cfg.n_agents)]

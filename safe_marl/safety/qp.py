@@ -135,7 +135,8 @@ def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor) -
     return rows_ok & (u.norm(dim=-1) <= radius + tol)
 
 
-def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, with_norm: bool, unit: float):
+def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, with_norm: bool, unit: float
+            ) -> tuple[Tensor, Tensor, Tensor]:
     """Nearest feasible candidate's active set per instance (call without autograd).
 
     ``u_hat`` ``[N, d]``, ``A`` ``[N, k, d]`` unit rows (ignored rows are ``0 u <= 1``),
