@@ -1,0 +1,211 @@
+"""The paper's Table I and Figs. 4-7 from a Hydra multirun of ``train.py``.
+
+    python -m safe_marl.report <multirun folder> [--window 100]
+
+Reads every run's ``.hydra/config.yaml``, ``episodes.csv`` and ``final_eval.pt`` and writes
+``report.md``, ``fig4_reward.png``, ``fig5_trajectories.png``, ``fig6_segment_agents.png`` and
+``fig7_segment_obstacle.png`` into the folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.patches import Circle, Rectangle  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
+
+COUNTED = ("collision", "violations_agent", "violations_obstacle", "violations_wall",
+           "shield_interventions", "shield_infeasible")
+
+
+@dataclass
+class Run:
+    label: str
+    seed: int
+    folder: Path
+    config: dict
+    columns: dict[str, np.ndarray]  # one value per training episode
+
+
+def algorithm_label(config: dict) -> str:
+    """``MADDPG``, ``MADDPG-CBF`` or ``MADDPG-CBF (differentiable)`` from a run's config."""
+    shield = config["shield"]
+    if not shield["enabled"]:
+        return "MADDPG"
+    return "MADDPG-CBF (differentiable)" if shield.get("differentiable") else "MADDPG-CBF"
+
+
+def load_runs(folder: Path) -> list[Run]:
+    """Every run below ``folder`` that has an ``episodes.csv``, sorted by label and seed."""
+    runs = []
+    for table in sorted(folder.rglob("episodes.csv")):
+        config = OmegaConf.to_container(OmegaConf.load(table.parent / ".hydra" / "config.yaml"),
+                                        resolve=False)
+        with open(table, newline="") as f:
+            rows = list(csv.DictReader(f))
+        columns = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+        runs.append(Run(algorithm_label(config), int(config["seed"]), table.parent, config,
+                        columns))
+    if not runs:
+        raise ValueError(f"no episodes.csv below {folder}: is it a multirun folder of train.py?")
+    return sorted(runs, key=lambda r: (r.label, r.seed))
+
+
+def table_one(runs: list[Run]) -> dict[str, dict[str, float]]:
+    """Table I per algorithm over all its seeds: collision episodes, episodes, ratio, and the
+    summed violation steps by kind, shield interventions and infeasible steps."""
+    table: dict[str, dict[str, float]] = {}
+    for run in runs:
+        row = table.setdefault(run.label, {"episodes": 0, "seeds": 0,
+                                           **{k: 0.0 for k in COUNTED}})
+        row["episodes"] += len(run.columns["episode"])
+        row["seeds"] += 1
+        for key in COUNTED:
+            row[key] += float(run.columns.get(key, np.zeros(1)).sum())
+    for row in table.values():
+        row["collision_ratio"] = row["collision"] / row["episodes"]
+    return table
+
+
+def moving_average(x: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over the last ``window`` values (fewer at the start)."""
+    c = np.cumsum(np.insert(x, 0, 0.0))
+    idx = np.arange(1, len(x) + 1)
+    lo = np.maximum(idx - window, 0)
+    return (c[idx] - c[lo]) / (idx - lo)
+
+
+def reward_curves(runs: list[Run], window: int) -> dict[str, dict[str, np.ndarray]]:
+    """Per algorithm: the per-episode total reward averaged over seeds (``raw``), its moving
+    average (``smooth``) and the spread over seeds of the smoothed curves (``std``)."""
+    curves = {}
+    for label in sorted({r.label for r in runs}):
+        rewards = [r.columns["total_reward"] for r in runs if r.label == label]
+        n = min(len(x) for x in rewards)
+        stack = np.stack([x[:n] for x in rewards])
+        smooth = np.stack([moving_average(x, window) for x in stack])
+        curves[label] = {"raw": stack.mean(0), "smooth": smooth.mean(0), "std": smooth.std(0)}
+    return curves
+
+
+def stabilisation_episode(curve: np.ndarray, tolerance: float = 0.01) -> int:
+    """First episode from which the curve stays within ``tolerance`` (relative) of its final
+    level, the mean of its last 10%."""
+    final = curve[-max(1, len(curve) // 10):].mean()
+    outside = np.abs(curve - final) > tolerance * abs(final)
+    return int(np.nonzero(outside)[0][-1] + 1) if outside.any() else 0
+
+
+def closest_window(distance: np.ndarray, half: int = 10) -> slice:
+    """The steps around the minimum of ``distance`` ``[T]``."""
+    t = int(distance.argmin())
+    return slice(max(0, t - half), min(len(distance), t + half + 1))
+
+
+def _draw_arena(ax, config: dict, obstacles: np.ndarray, radii: np.ndarray) -> None:
+    env = config["env"]
+    half, d_s, r = env["arena_half_size"], env["d_s"], env["agent_radius"]
+    ax.add_patch(Rectangle((-half, -half), 2 * half, 2 * half, fill=False, lw=2))
+    for (x, y), rad in zip(obstacles, radii, strict=True):
+        ax.add_patch(Circle((x, y), rad, color="0.4"))
+        ax.add_patch(Circle((x, y), rad + d_s + r, fill=False, ls="--", color="0.4"))
+    for i, (x, y) in enumerate(env["checkin_points"]):
+        ax.add_patch(Rectangle((x - 0.03, y - 0.03), 0.06, 0.06, color="k"))
+        ax.annotate(str(i + 1), (x + 0.04, y + 0.04))
+    ax.set_aspect("equal")
+
+
+def trajectory_figure(run: Run, path: Path, window: slice | None = None, title: str = "") -> None:
+    """Both patrolmen's paths in the first final-evaluation episode (optionally a segment)."""
+    td = torch.load(run.folder / "final_eval.pt", weights_only=False)
+    positions = torch.cat([td["agents", "position"][0, :1], td["next", "agents", "position"][0]])
+    p = positions.numpy()[window] if window is not None else positions.numpy()
+    fig = Figure(figsize=(5, 5))
+    ax = fig.subplots()
+    _draw_arena(ax, run.config, td["obstacles", "position"][0, 0].numpy(),
+                td["obstacles", "radius"][0, 0].numpy())
+    for i in range(p.shape[1]):
+        ax.plot(p[:, i, 0], p[:, i, 1], "-o", ms=2, label=f"Patrolman {'I' * (i + 1)}")
+    if window is not None:
+        lo, hi = p[..., :].reshape(-1, 2).min(0) - 0.2, p.reshape(-1, 2).max(0) + 0.2
+        ax.set_xlim(lo[0], hi[0]), ax.set_ylim(lo[1], hi[1])
+    ax.legend(loc="upper right", fontsize=7)
+    ax.set_title(title or f"{run.label}, seed {run.seed}")
+    fig.savefig(path, dpi=80)
+
+
+def write_report(folder: Path, window: int = 100) -> Path:
+    """Table I, Figs. 4-7 and the summary into ``folder``; returns the Markdown path."""
+    runs = load_runs(folder)
+    table, curves = table_one(runs), reward_curves(runs, window)
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
+    for label, c in curves.items():
+        x = np.arange(len(c["raw"]))
+        ax.plot(x, c["raw"], alpha=0.15)
+        ax.plot(x, c["smooth"], label=label, color=ax.lines[-1].get_color())
+        ax.fill_between(x, c["smooth"] - c["std"], c["smooth"] + c["std"], alpha=0.2,
+                        color=ax.lines[-1].get_color())
+    ax.set_xlabel("episode"), ax.set_ylabel("total reward of both agents"), ax.legend()
+    fig.savefig(folder / "fig4_reward.png", dpi=80)
+
+    shielded = [r for r in runs if r.label == "MADDPG-CBF"] or runs
+    run = shielded[0]
+    td = torch.load(run.folder / "final_eval.pt", weights_only=False)
+    positions = torch.cat([td["agents", "position"][0, :1], td["next", "agents", "position"][0]])
+    pair = (positions[:, 0] - positions[:, 1]).norm(dim=-1).numpy()
+    obstacle = torch.cdist(positions, td["obstacles", "position"][0, 0]).amin((1, 2)).numpy()
+    trajectory_figure(run, folder / "fig5_trajectories.png")
+    trajectory_figure(run, folder / "fig6_segment_agents.png", closest_window(pair),
+                      "closest approach of the two agents")
+    trajectory_figure(run, folder / "fig7_segment_obstacle.png", closest_window(obstacle),
+                      "closest approach to an obstacle")
+
+    lines = ["# Table I and Figs. 4-7", "", f"Runs: {len(runs)} in `{folder}`.", "",
+             "| | " + " | ".join(table) + " |", "|---|" + "---|" * len(table)]
+    rows = [("Number of collision episodes", "collision", "{:,.0f}"),
+            ("Number of episodes", "episodes", "{:,.0f}"),
+            ("Collision ratio", "collision_ratio", "{:.3%}"),
+            ("Agent-agent violation steps", "violations_agent", "{:,.0f}"),
+            ("Agent-obstacle violation steps", "violations_obstacle", "{:,.0f}"),
+            ("Agent-wall violation steps", "violations_wall", "{:,.0f}"),
+            ("Shield interventions (agent-steps)", "shield_interventions", "{:,.0f}"),
+            ("Shield infeasible steps", "shield_infeasible", "{:,.0f}")]
+    for name, key, fmt in rows:
+        lines.append(f"| {name} | " + " | ".join(fmt.format(t[key]) for t in table.values())
+                     + " |")
+    lines += ["", "| algorithm | check-ins per episode (all / last 10%) | reward stabilises at "
+              "episode | final reward level |", "|---|---|---|---|"]
+    for label, c in curves.items():
+        checkins = np.concatenate([r.columns["checkins"] for r in runs if r.label == label])
+        last = np.concatenate([r.columns["checkins"][-len(r.columns["checkins"]) // 10:]
+                               for r in runs if r.label == label])
+        level = c["smooth"][-max(1, len(c["smooth"]) // 10):].mean()
+        lines.append(f"| {label} | {checkins.mean():.3f} / {last.mean():.3f} | "
+                     f"{stabilisation_episode(c['smooth'])} | {level:,.0f} |")
+    lines += ["", "![Fig. 4](fig4_reward.png) ![Fig. 5](fig5_trajectories.png)",
+              "![Fig. 6](fig6_segment_agents.png) ![Fig. 7](fig7_segment_obstacle.png)", ""]
+    out = folder / "report.md"
+    out.write_text("\n".join(lines))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Table I and Figs. 4-7 of a train.py multirun")
+    parser.add_argument("folder", type=Path)
+    parser.add_argument("--window", type=int, default=100, help="moving-average episodes")
+    args = parser.parse_args(argv)
+    print(write_report(args.folder, args.window).read_text())
+
+
+if __name__ == "__main__":
+    main()

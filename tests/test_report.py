@@ -1,0 +1,90 @@
+"""safe_marl.report on small synthetic multirun folders with hand-checked numbers."""
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from safe_marl.envs import PatrolConfig, PatrolEnv
+from safe_marl.report import (
+    load_runs,
+    moving_average,
+    reward_curves,
+    stabilisation_episode,
+    table_one,
+    write_report,
+)
+
+FIELDS = ["episode", "total_reward", "collision", "violations_agent", "violations_obstacle",
+          "violations_wall", "checkins", "shield_interventions", "shield_infeasible"]
+
+
+def make_run(folder: Path, seed: int, shield: bool, rewards, collisions, checkins) -> None:
+    (folder / ".hydra").mkdir(parents=True)
+    env = PatrolConfig()
+    OmegaConf.save({"seed": seed, "shield": {"enabled": shield, "differentiable": False},
+                    "env": {"arena_half_size": env.arena_half_size, "d_s": env.d_s,
+                            "agent_radius": env.agent_radius,
+                            "checkin_points": env.checkin_points}},
+                   folder / ".hydra" / "config.yaml")
+    with open(folder / "episodes.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        writer.writeheader()
+        for i, (r, c, k) in enumerate(zip(rewards, collisions, checkins, strict=True)):
+            writer.writerow({"episode": i, "total_reward": r, "collision": c,
+                             "violations_agent": 2 * c, "violations_obstacle": c,
+                             "violations_wall": 0, "checkins": k,
+                             "shield_interventions": 5 if shield else 0,
+                             "shield_infeasible": 1 if shield else 0})
+    td = PatrolEnv(num_envs=2, seed=seed).rollout(10, break_when_any_done=False)
+    torch.save(td, folder / "final_eval.pt")
+
+
+@pytest.fixture
+def multirun(tmp_path: Path) -> Path:
+    make_run(tmp_path / "0", 0, False, [10, 20, 30, 40], [1, 1, 0, 1], [0, 0, 1, 1])
+    make_run(tmp_path / "1", 1, False, [30, 40, 50, 60], [1, 0, 0, 0], [0, 1, 1, 2])
+    make_run(tmp_path / "2", 0, True, [40, 40, 40, 40], [0, 0, 0, 0], [0, 0, 0, 0])
+    return tmp_path
+
+
+def test_table_one_counts_and_ratios(multirun):
+    table = table_one(load_runs(multirun))
+    assert set(table) == {"MADDPG", "MADDPG-CBF"}
+    base, cbf = table["MADDPG"], table["MADDPG-CBF"]
+    assert (base["collision"], base["episodes"], base["seeds"]) == (4, 8, 2)
+    assert base["collision_ratio"] == 0.5
+    assert (base["violations_agent"], base["violations_obstacle"]) == (8, 4)
+    assert (cbf["collision"], cbf["collision_ratio"]) == (0, 0.0)
+    assert (cbf["shield_interventions"], cbf["shield_infeasible"]) == (20, 4)
+
+
+def test_curves_and_stabilisation():
+    np.testing.assert_allclose(moving_average(np.array([1.0, 2, 3, 4]), 2), [1, 1.5, 2.5, 3.5])
+    assert stabilisation_episode(np.array([0.0, 5, 10, 10, 10, 10, 10, 10, 10, 10])) == 2
+    assert stabilisation_episode(np.full(20, 7.0)) == 0
+
+
+def test_reward_curves_average_over_seeds(tmp_path, multirun):
+    curves = reward_curves(load_runs(multirun), window=1)
+    np.testing.assert_allclose(curves["MADDPG"]["raw"], [20, 30, 40, 50])
+    np.testing.assert_allclose(curves["MADDPG"]["std"], [10, 10, 10, 10])
+    np.testing.assert_allclose(curves["MADDPG-CBF"]["smooth"], [40, 40, 40, 40])
+
+
+def test_report_writes_markdown_and_figures(multirun):
+    text = write_report(multirun, window=2).read_text()
+    assert "| Number of collision episodes | 4 | 0 |" in text
+    assert "| Collision ratio | 50.000% | 0.000% |" in text
+    assert "| MADDPG | 0.750 / 1.500 |" in text  # check-ins: all 6/8, last 10% = last episode
+    for name in ("fig4_reward", "fig5_trajectories", "fig6_segment_agents",
+                 "fig7_segment_obstacle"):
+        assert (multirun / f"{name}.png").stat().st_size > 1000
+
+
+def test_no_runs_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="no episodes.csv"):
+        load_runs(tmp_path)
