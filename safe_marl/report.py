@@ -1,10 +1,11 @@
 """The paper's Table I and Figs. 4-7 from a Hydra multirun of ``train.py``.
 
-    python -m safe_marl.report <multirun folder> [--window 100]
+    python -m safe_marl.report <multirun folder> [--window 100] [--out DIR]
 
 Reads every run's ``.hydra/config.yaml``, ``episodes.csv`` and ``final_eval.pt`` and writes
 ``report.md``, ``fig4_reward.png``, ``fig5_trajectories.png``, ``fig6_segment_agents.png`` and
-``fig7_segment_obstacle.png`` into the folder.
+``fig7_segment_obstacle.png`` into the folder (or ``--out``). Figs. 5-7 show the first
+final-evaluation episode (deterministic policy) of the first MADDPG-CBF run.
 """
 
 from __future__ import annotations
@@ -124,28 +125,38 @@ def _draw_arena(ax, config: dict, obstacles: np.ndarray, radii: np.ndarray) -> N
     ax.set_aspect("equal")
 
 
-def trajectory_figure(run: Run, path: Path, window: slice | None = None, title: str = "") -> None:
-    """Both patrolmen's paths in the first final-evaluation episode (optionally a segment)."""
+def first_eval_episode(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Agent positions ``[T + 1, n, d]`` (initial state first), obstacle centres and radii of
+    the run's first final-evaluation episode."""
     td = torch.load(run.folder / "final_eval.pt", weights_only=False)
     positions = torch.cat([td["agents", "position"][0, :1], td["next", "agents", "position"][0]])
-    p = positions.numpy()[window] if window is not None else positions.numpy()
+    return (positions.numpy(), td["obstacles", "position"][0, 0].numpy(),
+            td["obstacles", "radius"][0, 0].numpy())
+
+
+def trajectory_figure(run: Run, path: Path, window: slice | None = None, title: str = "") -> None:
+    """Both patrolmen's paths in the first final-evaluation episode (optionally a segment)."""
+    positions, obstacles, radii = first_eval_episode(run)
+    p = positions[window] if window is not None else positions
     fig = Figure(figsize=(5, 5))
     ax = fig.subplots()
-    _draw_arena(ax, run.config, td["obstacles", "position"][0, 0].numpy(),
-                td["obstacles", "radius"][0, 0].numpy())
+    _draw_arena(ax, run.config, obstacles, radii)
     for i in range(p.shape[1]):
         ax.plot(p[:, i, 0], p[:, i, 1], "-o", ms=2, label=f"Patrolman {'I' * (i + 1)}")
     if window is not None:
-        lo, hi = p[..., :].reshape(-1, 2).min(0) - 0.2, p.reshape(-1, 2).max(0) + 0.2
+        lo, hi = p.reshape(-1, 2).min(0) - 0.2, p.reshape(-1, 2).max(0) + 0.2
         ax.set_xlim(lo[0], hi[0]), ax.set_ylim(lo[1], hi[1])
     ax.legend(loc="upper right", fontsize=7)
     ax.set_title(title or f"{run.label}, seed {run.seed}")
     fig.savefig(path, dpi=80)
 
 
-def write_report(folder: Path, window: int = 100) -> Path:
-    """Table I, Figs. 4-7 and the summary into ``folder``; returns the Markdown path."""
+def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Path:
+    """Table I, Figs. 4-7 and the summary of the runs below ``folder`` into ``out`` (default:
+    ``folder``); returns the Markdown path."""
     runs = load_runs(folder)
+    out = out or folder
+    out.mkdir(parents=True, exist_ok=True)
     table, curves = table_one(runs), reward_curves(runs, window)
     fig = Figure(figsize=(7, 4))
     ax = fig.subplots()
@@ -156,21 +167,22 @@ def write_report(folder: Path, window: int = 100) -> Path:
         ax.fill_between(x, c["smooth"] - c["std"], c["smooth"] + c["std"], alpha=0.2,
                         color=ax.lines[-1].get_color())
     ax.set_xlabel("episode"), ax.set_ylabel("total reward of both agents"), ax.legend()
-    fig.savefig(folder / "fig4_reward.png", dpi=80)
+    fig.savefig(out / "fig4_reward.png", dpi=80)
 
     shielded = [r for r in runs if r.label == "MADDPG-CBF"] or runs
     run = shielded[0]
-    td = torch.load(run.folder / "final_eval.pt", weights_only=False)
-    positions = torch.cat([td["agents", "position"][0, :1], td["next", "agents", "position"][0]])
-    pair = (positions[:, 0] - positions[:, 1]).norm(dim=-1).numpy()
-    obstacle = torch.cdist(positions, td["obstacles", "position"][0, 0]).amin((1, 2)).numpy()
-    trajectory_figure(run, folder / "fig5_trajectories.png")
-    trajectory_figure(run, folder / "fig6_segment_agents.png", closest_window(pair),
+    positions, obstacles, _ = first_eval_episode(run)
+    pair = np.linalg.norm(positions[:, 0] - positions[:, 1], axis=-1)
+    obstacle = np.linalg.norm(positions[:, :, None] - obstacles[None, None], axis=-1).min((1, 2))
+    trajectory_figure(run, out / "fig5_trajectories.png")
+    trajectory_figure(run, out / "fig6_segment_agents.png", closest_window(pair),
                       "closest approach of the two agents")
-    trajectory_figure(run, folder / "fig7_segment_obstacle.png", closest_window(obstacle),
+    trajectory_figure(run, out / "fig7_segment_obstacle.png", closest_window(obstacle),
                       "closest approach to an obstacle")
 
-    lines = ["# Table I and Figs. 4-7", "", f"Runs: {len(runs)} in `{folder}`.", "",
+    seeds = {label: sorted(r.seed for r in runs if r.label == label) for label in table}
+    lines = ["# Table I and Figs. 4-7", "",
+             "Runs: " + "; ".join(f"{k}: seeds {v}" for k, v in seeds.items()) + ".", "",
              "| | " + " | ".join(table) + " |", "|---|" + "---|" * len(table)]
     rows = [("Number of collision episodes", "collision", "{:,.0f}"),
             ("Number of episodes", "episodes", "{:,.0f}"),
@@ -194,17 +206,18 @@ def write_report(folder: Path, window: int = 100) -> Path:
                      f"{stabilisation_episode(c['smooth'])} | {level:,.0f} |")
     lines += ["", "![Fig. 4](fig4_reward.png) ![Fig. 5](fig5_trajectories.png)",
               "![Fig. 6](fig6_segment_agents.png) ![Fig. 7](fig7_segment_obstacle.png)", ""]
-    out = folder / "report.md"
-    out.write_text("\n".join(lines))
-    return out
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Table I and Figs. 4-7 of a train.py multirun")
     parser.add_argument("folder", type=Path)
     parser.add_argument("--window", type=int, default=100, help="moving-average episodes")
+    parser.add_argument("--out", type=Path, help="where to write (default: the folder itself)")
     args = parser.parse_args(argv)
-    print(write_report(args.folder, args.window).read_text())
+    print(write_report(args.folder, args.window, args.out).read_text())
 
 
 if __name__ == "__main__":
