@@ -153,19 +153,17 @@ class CBFShield(Transform):
 
     Args:
         safety_filter: the :class:`CBFSafetyFilter`.
-        action_key, position_key, velocity_key, obstacle_position_key, obstacle_radius_key,
-        neighbour_acceleration_key: where the entries live (obstacle keys may be ``None``).
+        action_key: the action to rewrite.
+        state_keys: where the safety state lives, the keyword arguments of
+            :func:`make_safety_module` (``position_key``, ``velocity_key``,
+            ``obstacle_position_key``, ``obstacle_radius_key``, ``neighbour_acceleration_key``).
     """
 
     def __init__(
         self,
         safety_filter: CBFSafetyFilter,
         action_key: NestedKey = ("agents", "action"),
-        position_key: NestedKey = ("agents", "position"),
-        velocity_key: NestedKey = ("agents", "velocity"),
-        obstacle_position_key: NestedKey | None = ("obstacles", "position"),
-        obstacle_radius_key: NestedKey | None = ("obstacles", "radius"),
-        neighbour_acceleration_key: NestedKey | None = None,
+        **state_keys: NestedKey | None,
     ) -> None:
         # lists, not bare tuples: a tuple key would be split into several keys
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key],
@@ -175,10 +173,7 @@ class CBFShield(Transform):
         self.nominal_key, self.applied_key = (*group, "shield_nominal_action"), \
             (*group, "shield_action")
         self.diagnostic_keys = [(*group, name) for name in DIAGNOSTICS]
-        self.module = make_safety_module(
-            safety_filter, action_key, position_key, velocity_key, obstacle_position_key,
-            obstacle_radius_key, neighbour_acceleration_key,
-        )
+        self.module = make_safety_module(safety_filter, action_key, **state_keys)
 
     @property
     def recorded_keys(self) -> Sequence[NestedKey]:
