@@ -129,14 +129,16 @@ def _candidates(
 
 
 def _tolerance(u_hat: Tensor, radius: Tensor, unit: float) -> Tensor:
+    """Feasibility tolerance ``[N]`` of instances ``u_hat`` ``[d, N]``, scaled like them."""
     finite_r = torch.where(torch.isinf(radius), 0, radius)
-    return unit * (1 + _dot(u_hat.T, u_hat.T).sqrt() + finite_r)
+    return unit * (1 + _dot(u_hat, u_hat).sqrt() + finite_r)
 
 
 def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor) -> Tensor:
-    """``u`` ``[N, d]`` satisfies every row of ``A`` ``[N, k, d]`` and the norm bound."""
-    rows_ok = (_dot(A.movedim(-1, 0), u.T.unsqueeze(-1)) <= b + tol.unsqueeze(-1)).all(-1)
-    return rows_ok & (_dot(u.T, u.T).sqrt() <= radius + tol)
+    """``u`` ``[d, N]`` satisfies every row of ``A`` ``[d, k, N]``, ``b`` ``[k, N]`` and the
+    norm bound, within ``tol``."""
+    rows_ok = (_dot(A, u.unsqueeze(1)) <= b + tol).all(0)
+    return rows_ok & (_dot(u, u).sqrt() <= radius + tol)
 
 
 def _hyperplane_basis(a: Tensor) -> Tensor:
@@ -151,145 +153,192 @@ def _hyperplane_basis(a: Tensor) -> Tensor:
     return torch.stack([t1, torch.linalg.cross(a, t1, dim=0)])
 
 
-def _project(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
-             rows_in: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Project ``u_hat`` onto ``{A u <= b, ||u|| <= radius}`` exactly (call without autograd).
-
-    Component-first: ``u_hat`` ``[d, *B]`` (any ``d >= 1``), ``A`` ``[d, k, *B]``, ``b``
-    ``[k, *B]``, ``radius`` and ``tol`` ``[*B]``; ``rows_in`` (bool, broadcastable to
-    ``[k, *B]``) selects the rows that count. A row with a zero normal is the constant
-    ``0 <= b``. Incremental, as in Seidel's LP algorithm: with ``u_j`` the projection onto the
-    ball and rows ``0..j``, ``u_j = u_{j-1}`` if that satisfies row ``j``; otherwise row ``j`` is
-    active at ``u_j`` (strict convexity), so ``u_j`` solves the same problem one dimension lower,
-    on row ``j``'s hyperplane with rows ``0..j-1`` and the ball's cut; if that is empty, so is the
-    whole set. The lower problems do not depend on ``u_{j-1}``, so all ``k`` are solved at once
-    (recursively, down to intervals in 1-D) and only the choice runs row by row: ``O(k^d)``
-    elementwise work per instance in ``O(k d)`` batched operations. ``tol`` only judges
-    emptiness; a row counts as violated when it is, exactly.
-
-    Returns the projection ``[d, *B]``, its active rows ``[d, *B]`` (``k`` = none), whether the
-    ball is active ``[*B]`` and whether the set is non-empty ``[*B]``.
-    """
-    d, k = A.shape[:2]
-    eps, inf = _MIN_DET[A.dtype] ** 0.5, float("inf")
-    if k and d == 1:  # an interval: clip to the tightest row bounds and the ball
-        slope = A[0]
-        up, down = slope > eps, slope < -eps
-        flat_miss = ~(up | down) & (b < -tol)
-        if rows_in is not None:
-            up, down, flat_miss = up & rows_in, down & rows_in, flat_miss & rows_in
-        ratio = b / slope
-        hi_row, hi_arg = torch.where(up, ratio, inf).min(0)
-        lo_row, lo_arg = torch.where(down, ratio, -inf).max(0)
-        hi, lo = torch.minimum(hi_row, radius), torch.maximum(lo_row, -radius)
-        s = u_hat[0]
-        below, above = s < lo, ~(s < lo) & (s > hi)
-        rows = torch.where(below & (lo_row >= -radius), lo_arg,
-                           torch.where(above & (hi_row <= radius), hi_arg, k))
-        on_sphere = (below & (lo_row < -radius)) | (above & (hi_row > radius))
-        feasible = (lo <= hi + tol) & ~flat_miss.any(0)
-        return s.clamp(lo, hi).unsqueeze(0), rows.unsqueeze(0), on_sphere, feasible
-
-    n = _dot(u_hat, u_hat).sqrt()
-    on_sphere = n > radius
-    u = torch.where(on_sphere, u_hat * (radius / n), u_hat)
-    rows = torch.full_like(u_hat, k, dtype=torch.long)
-    if k == 0:
-        return u, rows, on_sphere, torch.ones_like(on_sphere)
-    norm = _dot(A, A).sqrt()  # unit rows: the hyperplane frames below assume them
+def _unit_rows(A: Tensor, b: Tensor, tol: Tensor, rows_in: Tensor | None
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Normalised rows ``A`` ``[d, k, *B]``, ``b`` ``[k, *B]`` (the hyperplane frames assume unit
+    normals), which rows count (``rows_in`` and a non-zero normal) and whether the rows with a
+    zero normal, the constants ``0 <= b``, all hold."""
+    eps = _MIN_DET[A.dtype] ** 0.5
+    norm = _dot(A, A).sqrt()
     live = norm > eps
     flat_miss = ~live & (b < -tol)
     if rows_in is not None:
         live, flat_miss = live & rows_in, flat_miss & rows_in
-    A, b = A / norm.clamp_min(eps), b / norm.clamp_min(eps)
-    feasible = ~flat_miss.any(0)
+    return A / norm.clamp_min(eps), b / norm.clamp_min(eps), live, ~flat_miss.any(0)
 
-    # row j's hyperplane {b_j a_j + T_j^T y}: row i < j reads (T_j a_i) y <= b_i - b_j a_i.a_j;
-    # the lower problems have rows i and batch (j, *B)
-    T = _hyperplane_basis(A)  # [d - 1, d, j, *B]
-    batch_ones = [1] * (b.dim() - 1)
-    earlier = torch.ones(k, k, dtype=torch.bool, device=A.device).triu(1).view(k, k, *batch_ones)
-    sub_u, sub_rows, sub_sphere, sub_ok = _project(
-        _dot(T.transpose(0, 1), u_hat.unsqueeze(1).unsqueeze(1)),  # [d - 1, j, *B]
-        _dot(T.transpose(0, 1).unsqueeze(2), A.unsqueeze(2).unsqueeze(1)),  # [d - 1, i, j, *B]
-        b.unsqueeze(1) - b.unsqueeze(0) * _dot(A.unsqueeze(2), A.unsqueeze(1)),  # [i, j, *B]
-        (radius**2 - b**2).clamp_min(0).sqrt(),  # the ball's cut by the plane, [j, *B]
-        tol.expand(b.shape),
-        earlier & live.unsqueeze(1),
-    )
-    lifted = b * A + _dot(sub_u.unsqueeze(1), T)  # [d, j, *B]
+
+def _restrict(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, a: Tensor, beta: Tensor
+              ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The problem restricted to the hyperplane ``{a.u = beta}`` (``a`` ``[d, *P]`` unit), in
+    the plane's frame ``u = beta a + T^T y``: row ``i`` reads ``(T a_i) y <= b_i - beta a.a_i``
+    and the ball becomes ``||y||^2 <= radius^2 - beta^2``. ``u_hat`` ``[d, *P]``, ``A``
+    ``[d, k, *P]``, ``b`` ``[k, *P]``, ``radius`` ``[*P]`` broadcast against ``a``.
+
+    Returns the frame ``T`` ``[d - 1, d, *P]``, ``y_hat`` ``[d - 1, *P]``, the rows
+    ``[d - 1, k, *P]`` and ``[k, *P]`` and the radius ``[*P]``.
+    """
+    T = _hyperplane_basis(a)
+    T_c = T.transpose(0, 1)  # [d, d - 1, *P]
+    return (T, _dot(T_c, u_hat.unsqueeze(1)), _dot(T_c.unsqueeze(2), A.unsqueeze(1)),
+            b - beta.unsqueeze(0) * _dot(A, a.unsqueeze(1)),
+            (radius**2 - beta**2).clamp_min(0).sqrt())
+
+
+def _interval(slope: Tensor, b: Tensor, radius: Tensor, tol: Tensor, rows_in: Tensor
+              ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The 1-D set ``{s: slope_i s <= b_i (rows_in), |s| <= radius}``: every row's upper and
+    lower bound ``[k, *B]`` (``+-inf`` where it sets none), the bounds ``lo``, ``hi`` and whether
+    it is non-empty ``[*B]``."""
+    eps, inf = _MIN_DET[slope.dtype] ** 0.5, float("inf")
+    up, down = (slope > eps) & rows_in, (slope < -eps) & rows_in
+    flat_miss = rows_in & ~(up | down) & (b < -tol)
+    ratio = b / slope
+    upper, lower = torch.where(up, ratio, inf), torch.where(down, ratio, -inf)
+    lo, hi = torch.maximum(lower.amax(0), -radius), torch.minimum(upper.amin(0), radius)
+    return upper, lower, lo, hi, (lo <= hi + tol) & ~flat_miss.any(0)
+
+
+def _project(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
+             rows_in: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """Project ``u_hat`` onto ``{A u <= b, ||u|| <= radius}`` exactly (call without autograd).
+
+    Component-first: ``u_hat`` ``[d, *B]`` (``d >= 2``), ``A`` ``[d, k, *B]``, ``b``
+    ``[k, *B]``, ``radius`` and ``tol`` ``[*B]``; ``rows_in`` (bool, broadcastable to
+    ``[k, *B]``) selects the rows that count. With ``u_j`` the projection onto the ball and rows
+    ``0..j``, ``u_j = u_{j-1}`` if that satisfies row ``j``; otherwise row ``j`` is active at
+    ``u_j``, which then solves the problem restricted to row ``j``'s hyperplane with rows
+    ``0..j-1``; if that is empty, so is the whole set. The ``k`` restricted problems are solved at
+    once (recursively, down to intervals), the choice runs row by row: ``O(k^d)`` elementwise work
+    per instance in ``O(k d)`` batched operations, no index bookkeeping (it would not fuse under
+    ``torch.compile``; :func:`_active_set` recovers the active set). ``tol`` only judges
+    emptiness; a row counts as violated when it is, exactly.
+
+    Returns the projection ``[d, *B]``, the row that moved it last ``[*B]`` (``k`` = none) and
+    whether the set is non-empty ``[*B]``.
+    """
+    d, k = A.shape[:2]
+    n = _dot(u_hat, u_hat).sqrt()
+    u = torch.where(n > radius, u_hat * (radius / n), u_hat)
+    last = torch.full_like(n, k, dtype=torch.long)
+    if k == 0:
+        return u, last, torch.ones_like(n, dtype=torch.bool)
+    A, b, live, feasible = _unit_rows(A, b, tol, rows_in)
+    # row j's restricted problem has the rows i < j and batch (j, *B)
+    T, y_hat, sub_A, sub_b, sub_r = _restrict(u_hat.unsqueeze(1), A.unsqueeze(2), b.unsqueeze(1),
+                                              radius.unsqueeze(0), A, b)
+    i_before_j = _row_index(k, b.dim(), A.device) < _row_index(k, b.dim() - 1, A.device)
+    sub_in = i_before_j & live.unsqueeze(1)  # [i, j, *B]
+    if d == 2:
+        _, _, lo, hi, sub_ok = _interval(sub_A[0], sub_b, sub_r, tol, sub_in)
+        y = y_hat.clamp(lo, hi)
+    else:
+        y, _, sub_ok = _project(y_hat, sub_A, sub_b, sub_r, tol, sub_in)
+    lifted = b * A + _dot(y.unsqueeze(1), T)  # [d, j, *B]
     sub_ok = sub_ok & (b.abs() <= radius + tol)  # the plane meets the ball
     for j in range(k):
         violated = live[j] & (_dot(A[:, j], u) > b[j])
         u = torch.where(violated, lifted[:, j], u)
-        row_j = torch.cat([torch.full_like(rows[:1], j), sub_rows[:, j]])
-        rows = torch.where(violated, row_j, rows)
-        on_sphere = torch.where(violated, sub_sphere[j], on_sphere)
+        last = torch.where(violated, j, last)
         feasible = feasible & (~violated | sub_ok[j])
-    return u, rows, on_sphere, feasible
+    return u, last, feasible
 
 
-def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor
-            ) -> tuple[Tensor, Tensor, Tensor]:
-    """:func:`_project` of instance-first ``u_hat`` ``[N, d]``, ``A`` ``[N, k, d]``, ``b``
-    ``[N, k]``: the active rows ``[N, d]``, ball flags and feasibility ``[N]``."""
-    _, rows, on_sphere, feasible = _project(
-        u_hat.T.contiguous(), A.permute(2, 1, 0).contiguous(), b.T.contiguous(), radius, tol)
-    return rows.T, on_sphere, feasible
+def _row_index(k: int, trailing: int, device: torch.device) -> Tensor:
+    """``0..k-1`` as ``[k, 1, ..., 1]`` with ``trailing`` ones, to broadcast against rows."""
+    return torch.arange(k, device=device).view(k, *[1] * trailing)
+
+
+def _active_set(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor, last: Tensor,
+                rows_in: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """Active rows ``[d, *B]`` (``k`` = none) and ball flag ``[*B]`` of :func:`_project`'s
+    solution (same arguments, and its ``last``): row ``last`` and, recursively, the active set
+    of its restricted problem, recomputed for that one row per instance."""
+    d, k = A.shape[:2]
+    outside = _dot(u_hat, u_hat).sqrt() > radius
+    if k == 0:
+        return torch.full_like(u_hat, k, dtype=torch.long), outside
+    A, b, live, _ = _unit_rows(A, b, tol, rows_in)
+    j = last.clamp_max(k - 1)
+    a = A.gather(1, j.expand(d, *j.shape).unsqueeze(1)).squeeze(1)
+    beta = b.gather(0, j.unsqueeze(0)).squeeze(0)
+    _, y_hat, sub_A, sub_b, sub_r = _restrict(u_hat, A, b, radius, a, beta)
+    sub_in = (_row_index(k, j.dim(), A.device) < j) & live
+    if d == 2:
+        upper, lower, lo, hi, _ = _interval(sub_A[0], sub_b, sub_r, tol, sub_in)
+        (lo_row, lo_arg), (hi_row, hi_arg) = lower.max(0), upper.min(0)
+        below, above = y_hat[0] < lo, (y_hat[0] >= lo) & (y_hat[0] > hi)
+        sub_rows = torch.where(below & (lo_row >= -sub_r), lo_arg,
+                               torch.where(above & (hi_row <= sub_r), hi_arg, k)).unsqueeze(0)
+        sub_sphere = (below & (lo_row < -sub_r)) | (above & (hi_row > sub_r))
+    else:
+        sub_last = _project(y_hat, sub_A, sub_b, sub_r, tol, sub_in)[1]
+        sub_rows, sub_sphere = _active_set(y_hat, sub_A, sub_b, sub_r, tol, sub_last, sub_in)
+    none = last == k
+    rows = torch.where(none, k, torch.cat([j.unsqueeze(0), sub_rows]))
+    return rows, torch.where(none, outside, sub_sphere)
+
+
+def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
+            compile: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+    """Active rows ``[d, N]``, ball flags and feasibility ``[N]`` (:func:`_project` arguments)."""
+    _, last, feasible = (_compiled_project() if compile else _project)(u_hat, A, b, radius, tol)
+    rows, on_sphere = _active_set(u_hat, A, b, radius, tol, last)
+    return rows, on_sphere, feasible
+
+
+@functools.cache
+def _compiled_project() -> Callable[..., tuple[Tensor, Tensor, Tensor]]:
+    return torch.compile(_project)
 
 
 def _slot_rows(A: Tensor, b: Tensor, sets: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The active rows ``[d_slots, d, N]``, right sides ``[d_slots, N]`` and padding flags of
-    ``sets`` ``[N, d_slots]`` (``k`` = padding) from ``A`` ``[N, k, d]``, ``b`` ``[N, k]``."""
-    N, k, d = A.shape
-    A_ext = torch.cat([A, A.new_zeros(N, 1, d)], 1)
-    b_ext = torch.cat([b, b.new_zeros(N, 1)], 1)
-    rows = torch.arange(N, device=A.device).unsqueeze(-1)
-    return A_ext[rows, sets].permute(1, 2, 0), b_ext[rows, sets].T, (sets == k).T
+    """The active rows ``[slot, d, N]``, right sides ``[slot, N]`` and padding flags of ``sets``
+    ``[slot, N]`` (``k`` = padding) from ``A`` ``[d, k, N]``, ``b`` ``[k, N]``."""
+    d, k, N = A.shape
+    A_ext = torch.cat([A, A.new_zeros(d, 1, N)], 1)
+    b_ext = torch.cat([b, b.new_zeros(1, N)], 0)
+    slots = len(sets)
+    A_S = A_ext.unsqueeze(0).expand(slots, d, k + 1, N).gather(
+        2, sets.view(slots, 1, 1, N).expand(slots, d, 1, N)).squeeze(2)
+    return A_S, b_ext.gather(0, sets), sets == k
 
 
 def _closed_form(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tensor,
                  on_sphere: Tensor) -> Tensor:
-    """The solution ``[N, d]`` of each instance's active set (differentiable)."""
+    """The solution ``[d, N]`` of each instance's active set (differentiable)."""
     A_S, b_S, pad = _slot_rows(A, b, sets)
-    return _candidates(u_hat.T, A_S, b_S, pad, on_sphere, radius)[0].T
+    return _candidates(u_hat, A_S, b_S, pad, on_sphere, radius)[0]
 
 
 def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tensor,
                on_sphere: Tensor, unit: float) -> Tensor:
-    """``u`` ``[N, d]`` is the projection: feasible, and ``u_hat - u`` is a non-negative
+    """``u`` ``[d, N]`` is the projection: feasible, and ``u_hat - u`` is a non-negative
     combination of the active rows and (if active) the sphere's normal ``u / ||u||``."""
     A_S, _, pad = _slot_rows(A, b, sets)
     normal_slot = on_sphere & pad & (pad.cumsum(0) == 1)  # the first free slot takes the normal
-    u_T = u.T
-    A_S = torch.where(normal_slot.unsqueeze(1), u_T / _dot(u_T, u_T).sqrt().clamp_min(1e-300), A_S)
+    A_S = torch.where(normal_slot.unsqueeze(1), u / _dot(u, u).sqrt().clamp_min(1e-300), A_S)
     pad = pad & ~normal_slot
-    d = A_S.shape[0]
+    d = len(A_S)
     eye = torch.eye(d, dtype=A.dtype, device=A.device).unsqueeze(-1)
     adj, det = _gram_adjugate(_gram(A_S) + eye * pad)
-    lam = _dot(adj, _dot(A_S.transpose(0, 1), (u_hat - u).T.unsqueeze(1)).unsqueeze(1)) / det
+    lam = _dot(adj, _dot(A_S.transpose(0, 1), (u_hat - u).unsqueeze(1)).unsqueeze(1)) / det
     tol = _tolerance(u_hat, radius, unit)
     return (_is_feasible(u, A, b, radius, tol) & (det > _MIN_DET[A.dtype])
             & ((lam >= -tol) | pad).all(0))
 
 
-@functools.cache
-def _compiled_search() -> Callable[..., tuple[Tensor, Tensor, Tensor]]:
-    return torch.compile(_search, dynamic=True)
-
-
 def _least_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, unit: float) -> Tensor:
     """Smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is feasible (bisection).
 
-    ``lin`` ``[k]`` is 1 on the linear rows, 0 on the box rows: the bound itself is never relaxed.
+    ``lin`` ``[k, 1]`` is 1 on the linear rows, 0 on the box rows: the bound is never relaxed.
     """
-    hi = (-b).amax(-1).clamp_min(0) * (1 + 1e-6) + 1e-12  # u = 0 is feasible at t = hi
+    hi = (-b).amax(0).clamp_min(0) * (1 + 1e-6) + 1e-12  # u = 0 is feasible at t = hi
     lo = torch.zeros_like(hi)
-    zero = torch.zeros(A.shape[0], A.shape[-1], dtype=A.dtype, device=A.device)
+    zero = A.new_zeros(A.shape[0], A.shape[-1])
     tol = _tolerance(zero, radius, unit)
     for _ in range(40 if A.dtype == torch.float64 else 24):
         mid = (lo + hi) / 2
-        ok = _search(zero, A, b + mid.unsqueeze(-1) * lin, radius, tol)[2]
+        ok = _project(zero, A, b + mid * lin, radius, tol)[2]
         hi, lo = torch.where(ok, mid, hi), torch.where(ok, lo, mid)
     # the test above accepts points violating by up to its tolerance, so ``hi`` may undercut the
     # exact minimum by that much; the relaxed set can then be empty for the exact candidates of
@@ -362,50 +411,56 @@ def solve_safety_qp(
         b = torch.cat([b, radius.unsqueeze(-1).expand(*batch, 2 * d)], -1)
         radius = torch.full_like(radius, float("inf"))
 
-    u_flat = u_hat.reshape(-1, d)  # explicit N below: reshape(-1, 0, d) is ambiguous for k = 0
-    A_flat = A.reshape(len(u_flat), A.shape[-2], d)
-    b_flat, r_flat = b.reshape(len(u_flat), A.shape[-2]), radius.reshape(-1)
-    N, k = A_flat.shape[:2]
-    sets = torch.full((N, d), k, dtype=torch.long, device=A.device)  # default: no active row
+    # component-first from here: [d, N], [d, k, N], [k, N]
+    N = batch.numel()
+    k = A.shape[-2]  # explicit shapes: reshape(-1, 0, d) is ambiguous
+    u_c, A_c, b_c = u_hat.reshape(N, d).T, A.reshape(N, k, d).permute(2, 1, 0), b.reshape(N, k).T
+    r_c = radius.reshape(N)
+    sets = torch.full((d, N), k, dtype=torch.long, device=A.device)  # default: no active row
     on_sphere = torch.zeros(N, dtype=torch.bool, device=A.device)
     found = torch.ones(N, dtype=torch.bool, device=A.device)
-    relax = torch.zeros_like(r_flat)
-    lin = (torch.arange(k, device=A.device) < k_lin).to(A.dtype)  # [k], 0 on the box rows
-    search = _compiled_search() if compile else _search
+    relax = torch.zeros_like(r_c)
+    lin = (torch.arange(k, device=A.device) < k_lin).to(A.dtype).unsqueeze(-1)  # 0 on box rows
+
+    def search(idx: Tensor, dtype: torch.dtype, tol_unit: float, shift: Tensor | float = 0.0
+               ) -> tuple[Tensor, Tensor, Tensor]:
+        x = [t[..., idx].to(dtype).contiguous() for t in (u0, A0, b0 + shift, r0)]
+        return _search(*x, _tolerance(x[0], x[-1], tol_unit), compile and dtype == out_dtype)
+
     with torch.no_grad():
-        u0, A0, b0, r0 = (x.detach() for x in (u_flat, A_flat, b_flat, r_flat))
+        u0, A0, b0, r0 = (x.detach() for x in (u_c, A_c, b_c, r_c))
         # minimal interference: a nominal action that satisfies everything is returned as is
         # (a float32 nominal is judged at float32 precision)
         todo = ~_is_feasible(u0, A0, b0, r0, _tolerance(u0, r0, nominal_tol))
         # the search runs in the input's dtype, in chunks that bound its k^(d-1) sub-rows
-        step = max(1, chunk_size // max(1, k) ** (d - 1))
-        for chunk in todo.nonzero().squeeze(-1).split(step):
-            x = [t[chunk].to(out_dtype) for t in (u0, A0, b0, r0)]
-            sets[chunk], on_sphere[chunk], found[chunk] = search(
-                *x, _tolerance(x[0], x[-1], nominal_tol))
+        for chunk in todo.nonzero().squeeze(-1).split(max(1, chunk_size // max(1, k) ** (d - 1))):
+            sets[:, chunk], on_sphere[chunk], found[chunk] = search(chunk, out_dtype, nominal_tol)
+    # copies: autograd keeps the indices, which the repair below updates in place
+    u = _closed_form(u_c, A_c, b_c, r_c, sets.clone(), on_sphere.clone())
+    with torch.no_grad():
+        redo = torch.zeros_like(todo)
         if out_dtype != torch.float64:
-            # a float32 search can pick a wrong active set among near-parallel rows; its float64
-            # closed form is certified (KKT) and the rest searched again in float64
-            u = _closed_form(u0, A0, b0, r0, sets, on_sphere)
-            redo = (todo & ~(found & _kkt_holds(u0, u, A0, b0, r0, sets, on_sphere, unit)))
-            redo = redo.nonzero().squeeze(-1)
-            if len(redo):
-                sets[redo], on_sphere[redo], found[redo] = _search(
-                    u0[redo], A0[redo], b0[redo], r0[redo], _tolerance(u0[redo], r0[redo], unit))
+            # a float32 search can pick a wrong active set among near-parallel rows: certify its
+            # float64 closed form (KKT) and search the rest again in float64
+            redo = todo & ~(found & _kkt_holds(u0, u.detach(), A0, b0, r0, sets, on_sphere, unit))
+            idx = redo.nonzero().squeeze(-1)
+            if len(idx):
+                sets[:, idx], on_sphere[idx], found[idx] = search(idx, torch.float64, unit)
         bad = (~found).nonzero().squeeze(-1)
         if len(bad):
             # finer tolerance: the relaxed set is a sliver, its projection ill-conditioned
             fine = unit * 1e-3
-            relax[bad] = _least_violation(A0[bad], b0[bad], r0[bad], lin, fine)
-            sets[bad], on_sphere[bad], _ = _search(
-                u0[bad], A0[bad], b0[bad] + relax[bad].unsqueeze(-1) * lin, r0[bad],
-                _tolerance(u0[bad], r0[bad], fine))
-
-    u = _closed_form(u_flat, A_flat, b_flat + relax.unsqueeze(-1) * lin, r_flat, sets, on_sphere)
+            relax[bad] = _least_violation(A0[..., bad], b0[..., bad], r0[bad], lin, fine)
+            sets[:, bad], on_sphere[bad], _ = search(bad, torch.float64, fine, relax * lin)
+        fix = (redo | ~found).nonzero().squeeze(-1)
+    if len(fix):
+        u = u.index_copy(1, fix, _closed_form(
+            u_c[:, fix], A_c[..., fix], (b_c + relax * lin)[:, fix], r_c[fix], sets[:, fix],
+            on_sphere[fix]))
     return QPSolution(
-        action=u.reshape(*batch, d).to(out_dtype),
+        action=u.T.reshape(*batch, d).to(out_dtype),
         infeasible=(~found).reshape(batch),
-        active_rows=(sets < k).sum(-1).reshape(batch),
+        active_rows=(sets < k).sum(0).reshape(batch),
         norm_active=on_sphere.reshape(batch),
         relaxation=relax.reshape(batch).to(out_dtype),
     )
