@@ -292,15 +292,17 @@ def _compiled_project() -> Callable[..., tuple[Tensor, Tensor, Tensor]]:
 
 
 def _slot_rows(A: Tensor, b: Tensor, sets: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The active rows ``[slot, d, N]``, right sides ``[slot, N]`` and padding flags of ``sets``
-    ``[slot, N]`` (``k`` = padding) from ``A`` ``[d, k, N]``, ``b`` ``[k, N]``."""
+    """The active rows ``[slot, d, N]`` (zero on padding), right sides ``[slot, N]`` and padding
+    flags of ``sets`` ``[slot, N]`` (``k`` = padding) from ``A`` ``[d, k, N]``, ``b`` ``[k, N]``."""
     d, k, N = A.shape
-    A_ext = torch.cat([A, A.new_zeros(d, 1, N)], 1)
-    b_ext = torch.cat([b, b.new_zeros(1, N)], 0)
+    pad = sets == k
+    idx = sets.clamp_max(max(k - 1, 0))
     slots = len(sets)
-    A_S = A_ext.unsqueeze(0).expand(slots, d, k + 1, N).gather(
-        2, sets.view(slots, 1, 1, N).expand(slots, d, 1, N)).squeeze(2)
-    return A_S, b_ext.gather(0, sets), sets == k
+    if k == 0:
+        return A.new_zeros(slots, d, N), b.new_zeros(slots, N), pad
+    A_S = A.unsqueeze(0).expand(slots, d, k, N).gather(
+        2, idx.view(slots, 1, 1, N).expand(slots, d, 1, N)).squeeze(2)
+    return (torch.where(pad.unsqueeze(1), 0, A_S), torch.where(pad, 0, b.gather(0, idx)), pad)
 
 
 def _closed_form(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tensor,
