@@ -19,7 +19,8 @@ def make_safety_filter(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> CBFSa
         raise ValueError("shield.bound must be 'norm' for PatrolEnv: the env scales every action "
                          "onto ||a|| <= a_max, which would move a box-bounded safe action")
     return CBFSafetyFilter(env_cfg.agent_radius, env_cfg.a_max, shield_cfg.barrier,
-                           env_cfg.arena_half_size, bound=shield_cfg.bound)
+                           env_cfg.arena_half_size, bound=shield_cfg.bound,
+                           compile=shield_cfg.compile)
 
 
 def _neighbour_key(shield_cfg: ShieldConfig) -> tuple[str, str] | None:

@@ -23,6 +23,8 @@ class ShieldConfig:
     learn_from: str = "safe"
     #: the actor loss differentiates through the safety layer
     differentiable: bool = False
+    #: run the QP search through torch.compile (faster on large batches; compiles for ~10-30 s)
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if self.learn_from not in ("safe", "nominal"):

@@ -3,6 +3,7 @@ enabled: true
 bound: norm
 learn_from: safe          # Algorithm 1: the critic learns from the applied (safe) action
 differentiable: false     # true: the actor loss differentiates through the safety layer
+compile: false            # true: torch.compile the QP search (faster on large batches)
 barrier:
   d_s: ${env.d_s}
   gamma: 1.0              # Gamma of dB/dt <= Gamma / B (eq. 7)

@@ -47,6 +47,7 @@ class CBFSafetyFilter(nn.Module):
         arena_half_size: square wall ``[-L, L]^d`` or ``None`` for no walls.
         action_scale, drag: the dynamics above.
         bound: ``"norm"`` (the paper) or ``"box"``.
+        compile: run the QP search through ``torch.compile`` (see :func:`solve_safety_qp`).
     """
 
     def __init__(
@@ -58,6 +59,7 @@ class CBFSafetyFilter(nn.Module):
         action_scale: float = 1.0,
         drag: float = 0.0,
         bound: str = "norm",
+        compile: bool = False,
     ) -> None:
         super().__init__()
         if not a_max > 0 or not action_scale > 0 or drag < 0 or agent_radius < 0:
@@ -68,6 +70,7 @@ class CBFSafetyFilter(nn.Module):
         self.barrier = barrier or BarrierConfig()
         self.arena_half_size = arena_half_size
         self.action_scale, self.drag, self.bound = action_scale, drag, bound
+        self.compile = compile
 
     def forward(
         self,
@@ -99,7 +102,8 @@ class CBFSafetyFilter(nn.Module):
         nominal = action.to(dtype)
         nominal = (clip_to_norm(nominal, self.a_max) if self.bound == "norm"
                    else nominal.clamp(-self.a_max, self.a_max))
-        sol = solve_safety_qp(nominal, self.action_scale * A, b, mask, self.a_max, self.bound)
+        sol = solve_safety_qp(nominal, self.action_scale * A, b, mask, self.a_max, self.bound,
+                              compile=self.compile)
         correction = (sol.action - nominal).norm(dim=-1, keepdim=True)
         intervened = correction > 1e-6 * (1 + nominal.norm(dim=-1, keepdim=True))
         return (
