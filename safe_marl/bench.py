@@ -1,31 +1,49 @@
 """Benchmarks, measured side by side in one process (warm-up, repeats, median).
 
-    python -m safe_marl.bench                 # env and shield, full sizes
-    python -m safe_marl.bench --quick         # about a minute
-    python -m safe_marl.bench --parts shield
+    python -m safe_marl.bench                          # every part, full sizes
+    python -m safe_marl.bench --quick                  # about a minute
+    python -m safe_marl.bench --parts shield scaling   # some parts
 
-Prints tables and writes ``outputs/bench/bench.json``.
+Parts: ``shield`` (our batched QP next to per-instance ``qpsolvers`` backends and the batched
+``qpth``), ``env`` (``PatrolEnv`` next to VMAS ``navigation``, with and without ``CBFShield``),
+``scaling`` (shield and env cost per agent as the agent count grows), ``training`` (frames and
+updates per second and a profile of short runs; ``--full-run`` adds the peak memory of a whole
+5,000-episode run). Prints tables and writes ``outputs/bench/bench.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import functools
+import importlib.util
 import json
 import platform
+import pstats
+import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from safe_marl.builders import make_env
-from safe_marl.config import ShieldConfig
+from safe_marl.config import Config, ShieldConfig, register_configs
 from safe_marl.envs import PatrolConfig
+from safe_marl.safety import CBFSafetyFilter
+from safe_marl.safety.constraints import BarrierConfig
 from safe_marl.safety.qp import solve_safety_qp
 from safe_marl.safety.reference import solve_reference
+
+CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
 
 def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
@@ -50,88 +68,315 @@ def random_instances(batch: int, rows: int, dtype: torch.dtype, seed: int = 0
     return u, A, b
 
 
+def _print_table(rows: Sequence[dict], columns: Sequence[str]) -> None:
+    def fmt(v: object) -> str:
+        if isinstance(v, float):
+            return f"{v:.2e}" if 0 < abs(v) < 1e-2 else f"{v:,.2f}" if abs(v) < 100 else f"{v:,.0f}"
+        return str(v)
+    cells = [[fmt(r.get(c, "")) for c in columns] for r in rows]
+    widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
+    print("  ".join(c.rjust(w) for c, w in zip(columns, widths, strict=True)))
+    for row in cells:
+        print("  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True)))
+
+
+# --------------------------------------------------------------------------------------------
+# 1. shield solver
+
+
+def _box_qp(u: torch.Tensor, A: torch.Tensor, b: torch.Tensor, a_max: float = 1.0):
+    """The box-bounded safety QP as qpth's ``(Q, p, G, h, A_eq, b_eq)``."""
+    n, d = u.shape
+    eye = torch.eye(d, dtype=u.dtype).expand(n, d, d)
+    empty = torch.empty(0, dtype=u.dtype)
+    return (eye, -u, torch.cat([A, eye, -eye], 1),
+            torch.cat([b, torch.full((n, 2 * d), a_max, dtype=u.dtype)], 1), empty, empty)
+
+
+def _qpth() -> Callable | None:
+    """qpth's batched primal-dual interior-point QP layer, if installed (README, Benchmarks)."""
+    if importlib.util.find_spec("qpth") is None:
+        return None
+    from qpth.qp import QPFunction
+    return QPFunction(verbose=-1, eps=1e-12, maxIter=50)
+
+
+def _ours(inst: tuple, bound: str, compile: bool, backward: bool) -> Callable[[], object]:
+    def run() -> None:
+        u, A, b = (x.detach().requires_grad_(backward) for x in inst)
+        action = solve_safety_qp(u, A, b, bound=bound, compile=compile).action
+        if backward:
+            action.sum().backward()
+    return run
+
+
+def _qpth_run(qpth: Callable, inst: tuple, backward: bool) -> Callable[[], object]:
+    def run() -> None:
+        u, A, b = (x.detach().requires_grad_(backward) for x in inst)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            action = qpth(*_box_qp(u, A, b))
+        if backward:
+            action.sum().backward()
+    return run
+
+
+def bench_shield(batches: list[int], row_counts: list[int], dtypes: list[torch.dtype],
+                 compiles: list[bool], repeats: int, reference_n: int, qpth_max_batch: int
+                 ) -> list[dict]:
+    """Agent-QPs per second of our solver next to per-instance ``qpsolvers`` and batched qpth.
+
+    Per bound and row count: the references solve ``reference_n`` float64 instances one at a
+    time (their rate), and give the max error of ours and of qpth on those instances; then our
+    solver (eager and ``compile=True``, forward and forward+backward) and qpth (box only: it has
+    no cone; up to ``qpth_max_batch``) run on each batch size."""
+    out, qpth = [], _qpth()
+    for bound in ("norm", "box"):
+        solvers = ("clarabel",) if bound == "norm" else ("daqp", "quadprog", "clarabel")
+        for rows in row_counts:
+            u, A, b = random_instances(reference_n, rows, torch.float64, seed=1)
+            rate = {s: reference_n / median_seconds(functools.partial(
+                solve_reference, u, A, b, bound=bound, solver=s), max(1, repeats // 2), 0)
+                for s in solvers}
+            ref, feasible = solve_reference(u, A, b, bound=bound, solver=solvers[0])
+            best = max(rate, key=rate.get)
+
+            def error(action: torch.Tensor, ref=ref, feasible=feasible) -> float:
+                return float(np.abs(action.detach().numpy() - ref)[feasible].max())
+
+            common = dict(bound=bound, rows=rows, reference=best, reference_qps=rate[best],
+                          reference_all={s: round(r) for s, r in rate.items()})
+            err = error(solve_safety_qp(u, A, b, bound=bound).action)
+            qpth_err = error(qpth(*_box_qp(u, A, b))) if qpth and bound == "box" else None
+            for batch in batches:
+                for dtype in dtypes:
+                    inst = random_instances(batch, rows, dtype)
+                    for compile in compiles:
+                        for backward in (False, True):
+                            sec = median_seconds(_ours(inst, bound, compile, backward), repeats)
+                            out.append(dict(common, solver="ours", batch=batch,
+                                            dtype=str(dtype)[6:], compile=compile,
+                                            backward=backward, qps=batch / sec, ms=sec * 1e3,
+                                            speedup=batch / sec / rate[best], max_error=err))
+                    if qpth and bound == "box" and batch <= qpth_max_batch:
+                        for backward in (False, True):
+                            sec = median_seconds(_qpth_run(qpth, inst, backward),
+                                                 max(1, repeats // 2))
+                            out.append(dict(common, solver="qpth", batch=batch,
+                                            dtype=str(dtype)[6:], compile=False,
+                                            backward=backward, qps=batch / sec, ms=sec * 1e3,
+                                            speedup=batch / sec / rate[best], max_error=qpth_err))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# 2. environment
+
+
+def _step_rate(env, steps: int, repeats: int, agents: int) -> float:
+    """Agent-steps per second of ``env.step`` with fixed random actions (no reset timed)."""
+    td = env.reset()
+    action = env.full_action_spec.rand()
+
+    def run() -> None:
+        for _ in range(steps):
+            td.update(action)
+            env.step(td)
+
+    return env.batch_size.numel() * agents * steps / median_seconds(run, repeats)
+
+
+def _vmas_env(num_envs: int, n_agents: int):
+    """VMAS ``navigation`` through TorchRL's ``VmasEnv``: the closest scenario (holonomic point
+    agents, a goal each, agent-agent collisions; its 12-ray LiDAR is part of its step)."""
+    from torchrl.envs.libs.vmas import VmasEnv
+    return VmasEnv("navigation", num_envs=num_envs, n_agents=n_agents, continuous_actions=True,
+                   max_steps=None, seed=0)
+
+
 def bench_env(sizes: list[int], steps: int, repeats: int) -> list[dict]:
-    """Agent-steps per second of ``PatrolEnv`` with random actions, with and without shield."""
+    """``PatrolEnv`` (2 agents, 3 obstacles) alone, with ``CBFShield`` (eager and compiled) and
+    VMAS navigation (2 agents), at each env count."""
+    cfg, has_vmas = PatrolConfig(), importlib.util.find_spec("vmas") is not None
     rows = []
-    cfg = PatrolConfig()
     for num_envs in sizes:
-        for shield in (False, True):
-            env = make_env(cfg, ShieldConfig(enabled=shield), num_envs, seed=0)
-            td = env.reset()
-            action = env.full_action_spec.rand()
-
-            def run(env=env, td=td, action=action):
-                for _ in range(steps):
-                    td.update(action)
-                    env.step(td)
-
-            sec = median_seconds(run, repeats)
-            rows.append(dict(num_envs=num_envs, shield=shield,
-                             agent_steps_per_s=num_envs * cfg.n_agents * steps / sec))
+        row = dict(num_envs=num_envs, agents=cfg.n_agents)
+        row["patrol"] = _step_rate(make_env(cfg, ShieldConfig(enabled=False), num_envs, 0),
+                                   steps, repeats, cfg.n_agents)
+        for compile in (False, True):
+            env = make_env(cfg, ShieldConfig(compile=compile), num_envs, 0)
+            row["patrol_shield_compiled" if compile else "patrol_shield"] = _step_rate(
+                env, steps, repeats, cfg.n_agents)
+        if has_vmas:
+            row["vmas_navigation"] = _step_rate(_vmas_env(num_envs, cfg.n_agents), steps,
+                                                repeats, cfg.n_agents)
+            row["patrol_vs_vmas"] = row["patrol"] / row["vmas_navigation"]
+        # per agent-step: the env step vs the shield's extra cost
+        row["shield_cost_vs_env_step"] = row["patrol"] / row["patrol_shield_compiled"] - 1
+        rows.append(row)
     return rows
 
 
-def bench_shield(batches: list[int], rows: int, repeats: int, reference_n: int) -> list[dict]:
-    """Agent-QPs per second of the batched solver next to per-instance ``qpsolvers``."""
+# --------------------------------------------------------------------------------------------
+# 3. scaling with the agent count
+
+
+def bench_scaling(env_agents: list[int], shield_agents: list[int], k_nearest: int, envs: int,
+                  steps: int, repeats: int) -> list[dict]:
+    """Microseconds per agent of the shield (random states at constant density, ``envs``
+    copies) and of the ``PatrolEnv`` step, with ``k_nearest`` neighbours and with all pairs."""
     out = []
-    for bound in ("box", "norm"):
-        u, A, b = random_instances(reference_n, rows, torch.float64, seed=1)
-        solvers = ("daqp", "quadprog", "clarabel") if bound == "box" else ("clarabel",)
-        ref_rate = {}
-        for solver in solvers:
-            sec = median_seconds(functools.partial(solve_reference, u, A, b, bound=bound,
-                                                   solver=solver), max(1, repeats // 2))
-            ref_rate[solver] = reference_n / sec
-        mine = solve_safety_qp(u, A, b, bound=bound).action.numpy()
-        ref, feasible = solve_reference(u, A, b, bound=bound, solver=solvers[0])
-        err = float(np.abs(mine - ref)[feasible].max()) if feasible.any() else float("nan")
-        best = max(ref_rate, key=ref_rate.get)
-        for batch in batches:
-            for dtype in (torch.float32, torch.float64):
-                inst = random_instances(batch, rows, dtype)
-                sec = median_seconds(functools.partial(solve_safety_qp, *inst, bound=bound),
+    for n in sorted(set(env_agents) | set(shield_agents)):
+        for k in (k_nearest, None):
+            if k is not None and k >= n + 2:
+                continue  # all pairs already
+            row = dict(agents=n, k_nearest=k if k is not None else "all")
+            barrier = BarrierConfig(k_nearest=k)
+            if n in shield_agents:
+                half = max(1.0, 0.25 * n**0.5)  # constant density beyond 16 agents
+                g = torch.Generator().manual_seed(0)
+                pos = (torch.rand(envs, n, 2, generator=g) * 2 - 1) * half
+                vel = torch.randn(envs, n, 2, generator=g) * 0.3
+                act = torch.randn(envs, n, 2, generator=g)
+                obstacles = (torch.rand(envs, 3, 2, generator=g) * 2 - 1) * half
+                radius = torch.full((envs, 3), 0.1)
+                filt = CBFSafetyFilter(agent_radius=0.05, a_max=1.0, barrier=barrier,
+                                       arena_half_size=half)
+                sec = median_seconds(functools.partial(filt, act, pos, vel, obstacles, radius),
                                      repeats)
-                out.append(dict(bound=bound, batch=batch, rows=rows, dtype=str(dtype)[6:],
-                                qps_per_s=batch / sec, ms_per_call=sec * 1e3,
-                                fastest_reference=best, reference_qps_per_s=ref_rate[best],
-                                speedup=batch / sec / ref_rate[best],
-                                max_error_vs_reference=err))
+                row["shield_us_per_agent"] = sec / (envs * n) * 1e6
+            if n in env_agents:
+                cfg = PatrolConfig(n_agents=n, arena_half_size=max(1.0, 0.25 * n**0.5))
+                for shield in (False, True):
+                    env = make_env(cfg, ShieldConfig(enabled=shield, barrier=barrier), envs, 0)
+                    rate = _step_rate(env, steps, repeats, n)
+                    row["env_shield_us_per_agent" if shield else "env_us_per_agent"] = 1e6 / rate
+            out.append(row)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# 4. training
+
+
+def _config(overrides: list[str]) -> Config:
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+        cfg = compose("config", overrides=overrides)
+    return OmegaConf.to_object(cfg)
+
+
+#: where the profile attributes time: (path fragment, function) pairs whose cumulative time
+#: counts (the largest entry per pair, so a function nested in a namesake is not counted twice)
+PROFILE_SHARES = {
+    "collection": [("collectors/_single.py", "rollout")],
+    "shield (in collection)": [("safe_marl/safety/shield.py", "_inv_call")],
+    "optimisation": [("objectives/ddpg.py", "forward"), ("autograd/graph.py",
+                     "_engine_run_backward"), ("optim/adam.py", "step"),
+                     ("nn/utils/clip_grad.py", "clip_grad_norm_"), ("objectives/utils.py", "step")],
+    "replay buffer": [("replay_buffers/tensordict.py", "extend"),
+                      ("replay_buffers/tensordict.py", "sample")],
+}
+
+
+def _cumulative(stats: pstats.Stats, spec: list[tuple[str, str]]) -> float:
+    return sum(max((cum for (file, _, func), (_, _, _, cum, _) in stats.stats.items()
+                    if func == name and fragment in file), default=0.0)
+               for fragment, name in spec)
+
+
+def bench_training(experiments: list[str], episodes: int, full_run: bool) -> list[dict]:
+    """Frames and gradient updates per second of short runs, and a cProfile of where the wall
+    time goes; with ``full_run`` the peak resident memory of a whole default run."""
+    from safe_marl.training import train
+    out = []
+    for experiment in experiments:
+        cfg = _config([f"+experiment={experiment}", f"train.episodes={episodes}",
+                       "train.eval_every=0", "train.eval_episodes=2", "train.checkpoint_every=0"])
+        with tempfile.TemporaryDirectory() as tmp:
+            profiler = cProfile.Profile()
+            start = time.perf_counter()
+            profiler.runcall(train, cfg, Path(tmp))
+            wall = time.perf_counter() - start
+        stats = pstats.Stats(profiler)
+        batches = -(-episodes // cfg.train.num_envs)
+        frames = batches * cfg.train.num_envs * cfg.env.max_steps
+        row = dict(experiment=experiment, episodes=episodes, wall_s=wall,
+                   frames_per_s=frames / wall,
+                   updates_per_s=batches * cfg.algorithm.updates_per_batch / wall)
+        for share, spec in PROFILE_SHARES.items():
+            row[share] = _cumulative(stats, spec) / wall
+        out.append(row)
+    if full_run:
+        for experiment in experiments:
+            with tempfile.TemporaryDirectory() as tmp:
+                start = time.perf_counter()
+                subprocess.run([sys.executable, "train.py", f"+experiment={experiment}",
+                                f"hydra.run.dir={tmp}"], check=True, capture_output=True,
+                               cwd=CONF_DIR.parent)
+                wall = time.perf_counter() - start
+            out.append(dict(experiment=experiment, episodes=5000, wall_s=wall,
+                            peak_rss_mb=resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+                            / 1024))
+    return out
+
+
+# --------------------------------------------------------------------------------------------
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description="safe_marl benchmarks")
-    parser.add_argument("--parts", nargs="+", default=["env", "shield"],
-                        choices=["env", "shield"])
+    parts = ["shield", "env", "scaling", "training"]
+    parser.add_argument("--parts", nargs="+", default=parts, choices=parts)
     parser.add_argument("--quick", action="store_true", help="small sizes, about a minute")
+    parser.add_argument("--full-run", action="store_true",
+                        help="training: also one whole 5,000-episode run per experiment "
+                             "(peak memory; ~7 and ~3 minutes)")
     parser.add_argument("--out", default="outputs/bench/bench.json")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    repeats = 3 if args.quick else 5
-    result = {"hardware": f"{platform.processor() or platform.machine()}, "
-                          f"{torch.get_num_threads()} torch threads, torch {torch.__version__}"}
+    quick = args.quick
+    repeats = 3 if quick else 5
+    result: dict = {"hardware": f"{platform.machine()}, {platform.processor() or '?'}, "
+                                f"{torch.get_num_threads()} torch thread(s), torch "
+                                f"{torch.__version__}", "quick": quick}
     print(result["hardware"])
-    if "env" in args.parts:
-        sizes = [256, 1024] if args.quick else [1024, 4096]
-        result["env"] = bench_env(sizes, steps=10 if args.quick else 50, repeats=repeats)
-        print(f"\n{'envs':>6} {'shield':>6} {'agent-steps/s':>14}")
-        for r in result["env"]:
-            print(f"{r['num_envs']:>6} {str(r['shield']):>6} {r['agent_steps_per_s']:>14,.0f}")
     if "shield" in args.parts:
-        batches = [256, 4096] if args.quick else [256, 65536]
-        result["shield"] = bench_shield(batches, rows=8, repeats=repeats,
-                                        reference_n=200 if args.quick else 1000)
-        print(f"\n{'bound':>5} {'batch':>6} {'dtype':>7} {'QPs/s':>12} {'ms/call':>8} "
-              f"{'fastest qpsolvers':>17} {'its QPs/s':>10} {'ratio':>7} {'max err':>8}")
-        for r in result["shield"]:
-            print(f"{r['bound']:>5} {r['batch']:>6} {r['dtype']:>7} {r['qps_per_s']:>12,.0f} "
-                  f"{r['ms_per_call']:>8.2f} {r['fastest_reference']:>17} "
-                  f"{r['reference_qps_per_s']:>10,.0f} {r['speedup']:>6.1f}x "
-                  f"{r['max_error_vs_reference']:>8.1e}")
+        result["shield"] = bench_shield(
+            batches=[256, 4096] if quick else [256, 4096, 65536],
+            row_counts=[8] if quick else [4, 8, 16],
+            dtypes=[torch.float32] if quick else [torch.float32, torch.float64],
+            compiles=[False] if quick else [False, True], repeats=repeats,
+            reference_n=100 if quick else 1000, qpth_max_batch=256 if quick else 4096)
+        print("\nshield solver (agent-QPs per second; reference: fastest per-instance backend)")
+        _print_table(result["shield"], ["bound", "rows", "solver", "batch", "dtype", "compile",
+                                        "backward", "qps", "ms", "reference", "reference_qps",
+                                        "speedup", "max_error"])
+    if "env" in args.parts:
+        result["env"] = bench_env([64, 1024] if quick else [64, 256, 1024, 4096, 16384],
+                                  steps=5 if quick else 20, repeats=repeats)
+        print("\nenvironment (agent-steps per second)")
+        _print_table(result["env"], list(result["env"][0]))
+    if "scaling" in args.parts:
+        result["scaling"] = bench_scaling(
+            env_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64],
+            shield_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64, 128, 256], k_nearest=4,
+            envs=16 if quick else 64, steps=3 if quick else 10, repeats=repeats)
+        print("\nscaling (microseconds per agent)")
+        _print_table(result["scaling"], ["agents", "k_nearest", "shield_us_per_agent",
+                                         "env_us_per_agent", "env_shield_us_per_agent"])
+    if "training" in args.parts:
+        result["training"] = bench_training(["patrol_cbf", "patrol_maddpg"],
+                                            episodes=50 if quick else 500,
+                                            full_run=args.full_run)
+        print("\ntraining (short runs; shares of wall time from cProfile)")
+        _print_table(result["training"], list(result["training"][0]) + (
+            ["peak_rss_mb"] if args.full_run else []))
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=1))
+    path.write_text(json.dumps(result, indent=1, default=str))
+    print(f"\nwrote {path}")
     return result
 
 
