@@ -288,6 +288,9 @@ def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
 
 @functools.cache
 def _compiled_project() -> Callable[..., tuple[Tensor, Tensor, Tensor]]:
+    # one graph per row count, dimension and dtype (the batch size becomes dynamic on its first
+    # change): more than dynamo's default of 8, past which it would silently run eagerly
+    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     return torch.compile(_project)
 
 

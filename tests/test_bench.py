@@ -1,0 +1,76 @@
+"""The benchmark's quick mode runs every part and writes the JSON the README tables come from
+(its timings are not asserted: this machine is shared and noisy)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from safe_marl import bench
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory) -> tuple[dict, dict]:
+    out = tmp_path_factory.mktemp("bench") / "bench.json"
+    result = bench.main(["--quick", "--out", str(out)])
+    return result, json.loads(out.read_text())
+
+
+def _positive(x: float) -> bool:
+    return math.isfinite(x) and x > 0
+
+
+def test_json_is_the_printed_result(quick) -> None:
+    result, written = quick
+    assert written["quick"] is True and "torch" in written["hardware"]
+    assert set(written) >= {"shield", "env", "scaling", "training"}
+    assert written["shield"] == json.loads(json.dumps(result["shield"], default=str))
+
+
+def test_shield_rows(quick) -> None:
+    rows = quick[1]["shield"]
+    ours = [r for r in rows if r["solver"] == "ours"]
+    assert {(r["bound"], r["batch"], r["backward"]) for r in ours} == {
+        (bound, batch, backward) for bound in ("norm", "box") for batch in (256, 4096)
+        for backward in (False, True)}
+    for r in ours:
+        assert _positive(r["qps"]) and _positive(r["reference_qps"])
+        assert r["speedup"] == pytest.approx(r["qps"] / r["reference_qps"])
+        assert r["ms"] == pytest.approx(r["batch"] / r["qps"] * 1e3)
+        assert r["max_error"] <= 1e-6  # against the per-instance reference, float64
+    assert {r["reference"] for r in ours if r["bound"] == "norm"} == {"clarabel"}
+    assert set(next(r for r in ours if r["bound"] == "box")["reference_all"]) == {
+        "daqp", "quadprog", "clarabel"}
+
+
+def test_env_rows(quick) -> None:
+    rows = quick[1]["env"]
+    assert [r["num_envs"] for r in rows] == [64, 1024]
+    for r in rows:
+        for key in ("patrol", "patrol_shield", "patrol_shield_compiled", "vmas_navigation"):
+            assert _positive(r[key]), key
+        assert r["patrol_vs_vmas"] == pytest.approx(r["patrol"] / r["vmas_navigation"])
+        assert r["shield_cost_vs_env_step"] == pytest.approx(
+            r["patrol"] / r["patrol_shield_compiled"] - 1)
+
+
+def test_scaling_rows(quick) -> None:
+    rows = quick[1]["scaling"]
+    assert {(r["agents"], r["k_nearest"]) for r in rows} == {(2, "all"), (8, 4), (8, "all")}
+    for r in rows:
+        for key in ("shield_us_per_agent", "env_us_per_agent", "env_shield_us_per_agent"):
+            assert _positive(r[key]), key
+
+
+def test_training_rows(quick) -> None:
+    rows = {r["experiment"]: r for r in quick[1]["training"]}
+    assert set(rows) == {"patrol_cbf", "patrol_maddpg"}
+    for r in rows.values():
+        assert _positive(r["frames_per_s"]) and _positive(r["updates_per_s"])
+        for share in bench.PROFILE_SHARES:
+            assert 0 <= r[share] <= 1, share
+        assert r["collection"] + r["optimisation"] + r["replay buffer"] <= 1.05
+    assert rows["patrol_cbf"]["shield (in collection)"] > 0
+    assert rows["patrol_maddpg"]["shield (in collection)"] == 0
