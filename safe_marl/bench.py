@@ -18,6 +18,7 @@ import cProfile
 import functools
 import importlib.util
 import json
+import os
 import platform
 import pstats
 import resource
@@ -68,16 +69,19 @@ def random_instances(batch: int, rows: int, dtype: torch.dtype, seed: int = 0
     return u, A, b
 
 
-def _print_table(rows: Sequence[dict], columns: Sequence[str]) -> None:
+def _table(rows: Sequence[dict], columns: Sequence[str], markdown: bool = False) -> str:
+    """Rows as an aligned text table, or as a Markdown table."""
     def fmt(v: object) -> str:
         if isinstance(v, float):
             return f"{v:.2e}" if 0 < abs(v) < 1e-2 else f"{v:,.2f}" if abs(v) < 100 else f"{v:,.0f}"
-        return str(v)
-    cells = [[fmt(r.get(c, "")) for c in columns] for r in rows]
+        return "" if v is None else str(v)
+    cells = [[fmt(r.get(c)) for c in columns] for r in rows]
+    if markdown:
+        lines = [list(columns), ["---"] * len(columns), *cells]
+        return "\n".join("| " + " | ".join(line) + " |" for line in lines)
     widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
-    print("  ".join(c.rjust(w) for c, w in zip(columns, widths, strict=True)))
-    for row in cells:
-        print("  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True)))
+    return "\n".join("  ".join(v.rjust(w) for v, w in zip(line, widths, strict=True))
+                     for line in [list(columns), *cells])
 
 
 # --------------------------------------------------------------------------------------------
@@ -324,6 +328,15 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
 # --------------------------------------------------------------------------------------------
 
 
+def _hardware() -> str:
+    cpuinfo = Path("/proc/cpuinfo")
+    models = [line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
+              if line.startswith("model name")] if cpuinfo.exists() else []
+    return (f"{models[0] if models else platform.processor() or platform.machine()}, "
+            f"{os.cpu_count()} cores, {torch.get_num_threads()} torch thread(s), "
+            f"torch {torch.__version__}, Python {platform.python_version()}")
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description="safe_marl benchmarks")
     parts = ["shield", "env", "scaling", "training"]
@@ -338,10 +351,9 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(args.threads)
     quick = args.quick
     repeats = 3 if quick else 5
-    result: dict = {"hardware": f"{platform.machine()}, {platform.processor() or '?'}, "
-                                f"{torch.get_num_threads()} torch thread(s), torch "
-                                f"{torch.__version__}", "quick": quick}
+    result: dict = {"hardware": _hardware(), "quick": quick}
     print(result["hardware"])
+    tables = []  # (title, part, columns)
     if "shield" in args.parts:
         result["shield"] = bench_shield(
             batches=[256, 4096] if quick else [256, 4096, 65536],
@@ -349,34 +361,38 @@ def main(argv: list[str] | None = None) -> dict:
             dtypes=[torch.float32] if quick else [torch.float32, torch.float64],
             compiles=[False] if quick else [False, True], repeats=repeats,
             reference_n=100 if quick else 1000, qpth_max_batch=256 if quick else 4096)
-        print("\nshield solver (agent-QPs per second; reference: fastest per-instance backend)")
-        _print_table(result["shield"], ["bound", "rows", "solver", "batch", "dtype", "compile",
-                                        "backward", "qps", "ms", "reference", "reference_qps",
-                                        "speedup", "max_error"])
+        tables.append(("Shield solver: agent-QPs per second (reference: the fastest per-instance "
+                       "backend, float64)", "shield",
+                       ["bound", "rows", "solver", "batch", "dtype", "compile", "backward", "qps",
+                        "ms", "reference", "reference_qps", "speedup", "max_error"]))
     if "env" in args.parts:
         result["env"] = bench_env([64, 1024] if quick else [64, 256, 1024, 4096, 16384],
                                   steps=5 if quick else 20, repeats=repeats)
-        print("\nenvironment (agent-steps per second)")
-        _print_table(result["env"], list(result["env"][0]))
+        tables.append(("Environment: agent-steps per second", "env", list(result["env"][0])))
     if "scaling" in args.parts:
         result["scaling"] = bench_scaling(
             env_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64],
             shield_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64, 128, 256], k_nearest=4,
             envs=16 if quick else 64, steps=3 if quick else 10, repeats=repeats)
-        print("\nscaling (microseconds per agent)")
-        _print_table(result["scaling"], ["agents", "k_nearest", "shield_us_per_agent",
-                                         "env_us_per_agent", "env_shield_us_per_agent"])
+        tables.append(("Scaling: microseconds per agent", "scaling",
+                       ["agents", "k_nearest", "shield_us_per_agent", "env_us_per_agent",
+                        "env_shield_us_per_agent"]))
     if "training" in args.parts:
         result["training"] = bench_training(["patrol_cbf", "patrol_maddpg"],
                                             episodes=50 if quick else 500,
                                             full_run=args.full_run)
-        print("\ntraining (short runs; shares of wall time from cProfile)")
-        _print_table(result["training"], list(result["training"][0]) + (
-            ["peak_rss_mb"] if args.full_run else []))
+        columns = list(dict.fromkeys(k for r in result["training"] for k in r))
+        tables.append(("Training: short runs (shares of wall time from cProfile) and whole runs",
+                       "training", columns))
+    markdown = [f"Hardware: {result['hardware']}"]
+    for title, part, columns in tables:
+        print(f"\n{title}\n{_table(result[part], columns)}")
+        markdown.append(f"{title}\n\n{_table(result[part], columns, markdown=True)}")
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=1, default=str))
-    print(f"\nwrote {path}")
+    path.with_suffix(".md").write_text("\n\n".join(markdown) + "\n")
+    print(f"\nwrote {path} and {path.with_suffix('.md')}")
     return result
 
 
