@@ -18,6 +18,7 @@ import cProfile
 import functools
 import importlib.util
 import json
+import math
 import os
 import platform
 import pstats
@@ -225,10 +226,22 @@ def bench_env(sizes: list[int], steps: int, repeats: int) -> list[dict]:
 # 3. scaling with the agent count
 
 
+def _grid_states(envs: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` agents on a jittered grid of spacing 0.5 (every pair apart, constant density) with
+    small random velocities: QPs like a crowded arena's, feasible, so the infeasible fallback
+    does not dominate the timing."""
+    g = torch.Generator().manual_seed(0)
+    side = math.ceil(n**0.5)
+    cells = torch.stack(torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij"), -1)
+    grid = (cells.reshape(-1, 2)[:n].float() - (side - 1) / 2) * 0.5
+    pos = grid + (torch.rand(envs, n, 2, generator=g) - 0.5) * 0.1
+    return pos, torch.randn(envs, n, 2, generator=g) * 0.1
+
+
 def bench_scaling(env_agents: list[int], shield_agents: list[int], k_nearest: int, envs: int,
                   steps: int, repeats: int) -> list[dict]:
-    """Microseconds per agent of the shield (random states at constant density, ``envs``
-    copies) and of the ``PatrolEnv`` step, with ``k_nearest`` neighbours and with all pairs."""
+    """Microseconds per agent of the shield (grid states, ``envs`` copies, walls, no obstacles)
+    and of the ``PatrolEnv`` step, with ``k_nearest`` neighbours and with all pairs."""
     out = []
     for n in sorted(set(env_agents) | set(shield_agents)):
         for k in (k_nearest, None):
@@ -237,17 +250,11 @@ def bench_scaling(env_agents: list[int], shield_agents: list[int], k_nearest: in
             row = dict(agents=n, k_nearest=k if k is not None else "all")
             barrier = BarrierConfig(k_nearest=k)
             if n in shield_agents:
-                half = max(1.0, 0.25 * n**0.5)  # constant density beyond 16 agents
-                g = torch.Generator().manual_seed(0)
-                pos = (torch.rand(envs, n, 2, generator=g) * 2 - 1) * half
-                vel = torch.randn(envs, n, 2, generator=g) * 0.3
-                act = torch.randn(envs, n, 2, generator=g)
-                obstacles = (torch.rand(envs, 3, 2, generator=g) * 2 - 1) * half
-                radius = torch.full((envs, 3), 0.1)
+                pos, vel = _grid_states(envs, n)
+                act = torch.randn(envs, n, 2, generator=torch.Generator().manual_seed(0))
                 filt = CBFSafetyFilter(agent_radius=0.05, a_max=1.0, barrier=barrier,
-                                       arena_half_size=half)
-                sec = median_seconds(functools.partial(filt, act, pos, vel, obstacles, radius),
-                                     repeats)
+                                       arena_half_size=float(pos.abs().max()) + 0.5)
+                sec = median_seconds(functools.partial(filt, act, pos, vel), repeats)
                 row["shield_us_per_agent"] = sec / (envs * n) * 1e6
             if n in env_agents:
                 cfg = PatrolConfig(n_agents=n, arena_half_size=max(1.0, 0.25 * n**0.5))

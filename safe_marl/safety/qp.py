@@ -35,6 +35,7 @@ always finite.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -332,24 +333,31 @@ def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, s
             & ((lam >= -tol) | pad).all(0))
 
 
-def _least_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, unit: float) -> Tensor:
-    """Smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is feasible (bisection).
+def _least_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, unit: float,
+                     sections: int = 64) -> Tensor:
+    """Smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is feasible.
 
     ``lin`` ``[k, 1]`` is 1 on the linear rows, 0 on the box rows: the bound is never relaxed.
+    Feasibility is monotone in ``t``, so the bracket is cut into ``sections`` per round, all
+    tested in one batched :func:`_project` call: ``log2(sections)`` bits a round, 42 in all.
     """
     hi = (-b).amax(0).clamp_min(0) * (1 + 1e-6) + 1e-12  # u = 0 is feasible at t = hi
     lo = torch.zeros_like(hi)
-    zero = A.new_zeros(A.shape[0], A.shape[-1])
+    n = hi.shape[-1]
+    zero = A.new_zeros(A.shape[0], sections - 1, n)
     tol = _tolerance(zero, radius, unit)
-    for _ in range(40 if A.dtype == torch.float64 else 24):
-        mid = (lo + hi) / 2
-        ok = _project(zero, A, b + mid * lin, radius, tol)[2]
-        hi, lo = torch.where(ok, mid, hi), torch.where(ok, lo, mid)
+    frac = torch.arange(1, sections, dtype=A.dtype, device=A.device).unsqueeze(-1) / sections
+    for _ in range(math.ceil(42 / math.log2(sections))):
+        t = lo + (hi - lo) * frac  # [sections - 1, n]
+        ok = _project(zero, A.unsqueeze(2), (b.unsqueeze(1) + lin.unsqueeze(1) * t),
+                      radius, tol)[2]
+        below = (~ok).sum(0)  # sections known infeasible
+        lo, hi = lo + (hi - lo) * below / sections, lo + (hi - lo) * (below + 1) / sections
     # the test above accepts points violating by up to its tolerance, so ``hi`` may undercut the
     # exact minimum by that much; the relaxed set can then be empty for the exact candidates of
     # another ``u_hat`` (e.g. a tangent point of the sphere with rho^2 < 0). Two tolerances more
     # make it non-empty with interior, so the final search always finds its projection.
-    return hi + 2 * tol
+    return hi + 2 * tol[0]
 
 
 def solve_safety_qp(
