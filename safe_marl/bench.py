@@ -257,7 +257,7 @@ def bench_scaling(env_agents: list[int], shield_agents: list[int], k_nearest: in
                 sec = median_seconds(functools.partial(filt, act, pos, vel), repeats)
                 row["shield_us_per_agent"] = sec / (envs * n) * 1e6
             if n in env_agents:
-                cfg = PatrolConfig(n_agents=n, arena_half_size=max(1.0, 0.25 * n**0.5))
+                cfg = PatrolConfig(n_agents=n, arena_half_size=max(1.0, 0.4 * n**0.5))
                 for shield in (False, True):
                     env = make_env(cfg, ShieldConfig(enabled=shield, barrier=barrier), envs, 0)
                     rate = _step_rate(env, steps, repeats, n)
@@ -360,7 +360,18 @@ def main(argv: list[str] | None = None) -> dict:
     repeats = 3 if quick else 5
     result: dict = {"hardware": _hardware(), "quick": quick}
     print(result["hardware"])
-    tables = []  # (title, part, columns)
+    path = Path(args.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    markdown = [f"Hardware: {result['hardware']}"]
+
+    def report(title: str, part: str, columns: list[str]) -> None:
+        """Print the part's table and rewrite the JSON and Markdown: nothing is lost if a later
+        part fails or is interrupted."""
+        print(f"\n{title}\n{_table(result[part], columns)}", flush=True)
+        markdown.append(f"{title}\n\n{_table(result[part], columns, markdown=True)}")
+        path.write_text(json.dumps(result, indent=1, default=str))
+        path.with_suffix(".md").write_text("\n\n".join(markdown) + "\n")
+
     if "shield" in args.parts:
         result["shield"] = bench_shield(
             batches=[256, 4096] if quick else [256, 4096, 65536],
@@ -368,37 +379,29 @@ def main(argv: list[str] | None = None) -> dict:
             dtypes=[torch.float32] if quick else [torch.float32, torch.float64],
             compiles=[False] if quick else [False, True], repeats=repeats,
             reference_n=100 if quick else 1000, qpth_max_batch=256 if quick else 4096)
-        tables.append(("Shield solver: agent-QPs per second (reference: the fastest per-instance "
-                       "backend, float64)", "shield",
-                       ["bound", "rows", "solver", "batch", "dtype", "compile", "backward", "qps",
-                        "ms", "reference", "reference_qps", "speedup", "max_error"]))
+        report("Shield solver: agent-QPs per second (reference: the fastest per-instance "
+               "backend, float64)", "shield",
+               ["bound", "rows", "solver", "batch", "dtype", "compile", "backward", "qps", "ms",
+                "reference", "reference_qps", "speedup", "max_error"])
     if "env" in args.parts:
         result["env"] = bench_env([64, 1024] if quick else [64, 256, 1024, 4096, 16384],
                                   steps=5 if quick else 20, repeats=repeats)
-        tables.append(("Environment: agent-steps per second", "env", list(result["env"][0])))
+        report("Environment: agent-steps per second", "env", list(result["env"][0]))
     if "scaling" in args.parts:
         result["scaling"] = bench_scaling(
             env_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64],
             shield_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64, 128, 256], k_nearest=4,
             envs=16 if quick else 64, steps=3 if quick else 10, repeats=repeats)
-        tables.append(("Scaling: microseconds per agent", "scaling",
-                       ["agents", "k_nearest", "shield_us_per_agent", "env_us_per_agent",
-                        "env_shield_us_per_agent"]))
+        report("Scaling: microseconds per agent", "scaling",
+               ["agents", "k_nearest", "shield_us_per_agent", "env_us_per_agent",
+                "env_shield_us_per_agent"])
     if "training" in args.parts:
         result["training"] = bench_training(["patrol_cbf", "patrol_maddpg"],
                                             episodes=50 if quick else 500,
                                             full_run=args.full_run)
         columns = list(dict.fromkeys(k for r in result["training"] for k in r))
-        tables.append(("Training: short runs (shares of wall time from cProfile) and whole runs",
-                       "training", columns))
-    markdown = [f"Hardware: {result['hardware']}"]
-    for title, part, columns in tables:
-        print(f"\n{title}\n{_table(result[part], columns)}")
-        markdown.append(f"{title}\n\n{_table(result[part], columns, markdown=True)}")
-    path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=1, default=str))
-    path.with_suffix(".md").write_text("\n\n".join(markdown) + "\n")
+        report("Training: short runs (shares of wall time from cProfile) and whole runs",
+               "training", columns)
     print(f"\nwrote {path} and {path.with_suffix('.md')}")
     return result
 
