@@ -238,15 +238,15 @@ def _grid_states(envs: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
     return pos, torch.randn(envs, n, 2, generator=g) * 0.1
 
 
-def bench_scaling(env_agents: list[int], shield_agents: list[int], k_nearest: int, envs: int,
-                  steps: int, repeats: int) -> list[dict]:
+def bench_scaling(env_agents: list[int], shield_agents: list[int], k_nearest: int,
+                  all_pairs_max: int, envs: int, steps: int, repeats: int) -> list[dict]:
     """Microseconds per agent of the shield (grid states, ``envs`` copies, walls, no obstacles)
     and of the ``PatrolEnv`` step, with ``k_nearest`` neighbours and with all pairs."""
     out = []
     for n in sorted(set(env_agents) | set(shield_agents)):
         for k in (k_nearest, None):
-            if k is not None and k >= n + 2:
-                continue  # all pairs already
+            if (k is not None and k >= n + 2) or (k is None and n > all_pairs_max):
+                continue  # all pairs already / all pairs too costly (their rows grow with n)
             row = dict(agents=n, k_nearest=k if k is not None else "all")
             barrier = BarrierConfig(k_nearest=k)
             if n in shield_agents:
@@ -344,64 +344,79 @@ def _hardware() -> str:
             f"torch {torch.__version__}, Python {platform.python_version()}")
 
 
+#: each part's table: title and columns (``None``: every key of its rows)
+TABLES = {
+    "shield": ("Shield solver: agent-QPs per second (reference: the fastest per-instance "
+               "backend, float64)",
+               ["bound", "rows", "solver", "batch", "dtype", "compile", "backward", "qps", "ms",
+                "reference", "reference_qps", "speedup", "max_error"]),
+    "env": ("Environment: agent-steps per second", None),
+    "scaling": ("Scaling: microseconds per agent",
+                ["agents", "k_nearest", "shield_us_per_agent", "env_us_per_agent",
+                 "env_shield_us_per_agent"]),
+    "training": ("Training: short runs (shares of wall time from cProfile) and whole runs",
+                 None),
+}
+
+
+def markdown(result: dict) -> str:
+    """Every part of a result as Markdown tables."""
+    out = [f"Hardware: {result['hardware']}"]
+    for part, (title, columns) in TABLES.items():
+        if part in result:
+            rows = result[part]
+            columns = columns or list(dict.fromkeys(k for r in rows for k in r))
+            out.append(f"{title}\n\n{_table(rows, columns, markdown=True)}")
+    return "\n\n".join(out) + "\n"
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description="safe_marl benchmarks")
-    parts = ["shield", "env", "scaling", "training"]
+    parts = list(TABLES)
     parser.add_argument("--parts", nargs="+", default=parts, choices=parts)
     parser.add_argument("--quick", action="store_true", help="small sizes, about a minute")
     parser.add_argument("--full-run", action="store_true",
                         help="training: also one whole 5,000-episode run per experiment "
                              "(peak memory; ~7 and ~3 minutes)")
+    parser.add_argument("--merge", action="store_true",
+                        help="keep the other parts of an existing --out file")
     parser.add_argument("--out", default="outputs/bench/bench.json")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     quick = args.quick
     repeats = 3 if quick else 5
-    result: dict = {"hardware": _hardware(), "quick": quick}
-    print(result["hardware"])
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    markdown = [f"Hardware: {result['hardware']}"]
-
-    def report(title: str, part: str, columns: list[str]) -> None:
-        """Print the part's table and rewrite the JSON and Markdown: nothing is lost if a later
-        part fails or is interrupted."""
-        print(f"\n{title}\n{_table(result[part], columns)}", flush=True)
-        markdown.append(f"{title}\n\n{_table(result[part], columns, markdown=True)}")
-        path.write_text(json.dumps(result, indent=1, default=str))
-        path.with_suffix(".md").write_text("\n\n".join(markdown) + "\n")
-
-    if "shield" in args.parts:
-        result["shield"] = bench_shield(
+    result: dict = json.loads(path.read_text()) if args.merge and path.exists() else {}
+    result |= {"hardware": _hardware(), "quick": quick}
+    print(result["hardware"])
+    runs = {
+        "shield": lambda: bench_shield(
             batches=[256, 4096] if quick else [256, 4096, 65536],
             row_counts=[8] if quick else [4, 8, 16],
             dtypes=[torch.float32] if quick else [torch.float32, torch.float64],
             compiles=[False] if quick else [False, True], repeats=repeats,
-            reference_n=100 if quick else 1000, qpth_max_batch=256 if quick else 4096)
-        report("Shield solver: agent-QPs per second (reference: the fastest per-instance "
-               "backend, float64)", "shield",
-               ["bound", "rows", "solver", "batch", "dtype", "compile", "backward", "qps", "ms",
-                "reference", "reference_qps", "speedup", "max_error"])
-    if "env" in args.parts:
-        result["env"] = bench_env([64, 1024] if quick else [64, 256, 1024, 4096, 16384],
-                                  steps=5 if quick else 20, repeats=repeats)
-        report("Environment: agent-steps per second", "env", list(result["env"][0]))
-    if "scaling" in args.parts:
-        result["scaling"] = bench_scaling(
+            reference_n=100 if quick else 1000, qpth_max_batch=256 if quick else 4096),
+        "env": lambda: bench_env([64, 1024] if quick else [64, 256, 1024, 4096, 16384],
+                                 steps=5 if quick else 20, repeats=repeats),
+        "scaling": lambda: bench_scaling(
             env_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64],
             shield_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64, 128, 256], k_nearest=4,
-            envs=16 if quick else 64, steps=3 if quick else 10, repeats=repeats)
-        report("Scaling: microseconds per agent", "scaling",
-               ["agents", "k_nearest", "shield_us_per_agent", "env_us_per_agent",
-                "env_shield_us_per_agent"])
-    if "training" in args.parts:
-        result["training"] = bench_training(["patrol_cbf", "patrol_maddpg"],
-                                            episodes=50 if quick else 500,
-                                            full_run=args.full_run)
-        columns = list(dict.fromkeys(k for r in result["training"] for k in r))
-        report("Training: short runs (shares of wall time from cProfile) and whole runs",
-               "training", columns)
+            all_pairs_max=8 if quick else 64, envs=16 if quick else 64,
+            steps=3 if quick else 10, repeats=repeats),
+        "training": lambda: bench_training(["patrol_cbf", "patrol_maddpg"],
+                                           episodes=50 if quick else 500, full_run=args.full_run),
+    }
+    for part in parts:
+        if part in args.parts:
+            result[part] = runs[part]()
+            title, columns = TABLES[part]
+            columns = columns or list(dict.fromkeys(k for r in result[part] for k in r))
+            print(f"\n{title}\n{_table(result[part], columns)}", flush=True)
+            # after every part: nothing is lost if a later one fails or is interrupted
+            path.write_text(json.dumps(result, indent=1, default=str))
+            path.with_suffix(".md").write_text(markdown(result))
     print(f"\nwrote {path} and {path.with_suffix('.md')}")
     return result
 

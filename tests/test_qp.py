@@ -555,3 +555,18 @@ def test_no_rows() -> None:
         box = solve_safety_qp(u, A, b, a_max=2.0, bound="box").action
         torch.testing.assert_close(norm, torch.full_like(u, np.sqrt(2.0)))
         torch.testing.assert_close(box, torch.full_like(u, 2.0))
+
+
+def test_compiled_search_matches_eager() -> None:
+    """``compile=True`` runs the same search through ``torch.compile``: same active sets and
+    flags, actions equal to float32 round-off (d = 2, 16 rows; the float64 repair and fallback
+    paths are shared, not compiled)."""
+    u, A, b, a_max = (torch.as_tensor(x, dtype=F32)
+                      for x in make_instances("many", "norm", 2, 2_000, seed=7))
+    eager = solve_safety_qp(u, A, b, a_max=a_max)
+    compiled = solve_safety_qp(u, A, b, a_max=a_max, compile=True)
+    assert torch.equal(eager.infeasible, compiled.infeasible)
+    assert torch.equal(eager.active_rows, compiled.active_rows)
+    assert torch.equal(eager.norm_active, compiled.norm_active)
+    assert (eager.active_rows > 0).float().mean() > 0.5  # the search had work to do
+    torch.testing.assert_close(compiled.action, eager.action, rtol=0, atol=1e-5)
