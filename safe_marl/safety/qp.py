@@ -333,8 +333,12 @@ def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, s
             & ((lam >= -tol) | pad).all(0))
 
 
+#: sections per round of the least-violation search (:func:`_least_violation`)
+_SECTIONS = 64
+
+
 def _least_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, unit: float,
-                     sections: int = 64) -> Tensor:
+                     sections: int = _SECTIONS) -> Tensor:
     """Smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is feasible.
 
     ``lin`` ``[k, 1]`` is 1 on the linear rows, 0 on the box rows: the bound is never relaxed.
@@ -446,7 +450,8 @@ def solve_safety_qp(
         # (a float32 nominal is judged at float32 precision)
         todo = ~_is_feasible(u0, A0, b0, r0, _tolerance(u0, r0, nominal_tol))
         # the search runs in the input's dtype, in chunks that bound its k^(d-1) sub-rows
-        for chunk in todo.nonzero().squeeze(-1).split(max(1, chunk_size // max(1, k) ** (d - 1))):
+        step = max(1, chunk_size // max(1, k) ** (d - 1))
+        for chunk in todo.nonzero().squeeze(-1).split(step):
             sets[:, chunk], on_sphere[chunk], found[chunk] = search(chunk, out_dtype, nominal_tol)
     # copies: autograd keeps the indices, which the repair below updates in place
     u = _closed_form(u_c, A_c, b_c, r_c, sets.clone(), on_sphere.clone())
@@ -460,10 +465,12 @@ def solve_safety_qp(
             if len(idx):
                 sets[:, idx], on_sphere[idx], found[idx] = search(idx, torch.float64, unit)
         bad = (~found).nonzero().squeeze(-1)
+        # finer tolerance: the relaxed set is a sliver, its projection ill-conditioned
+        fine = unit * 1e-3
         if len(bad):
-            # finer tolerance: the relaxed set is a sliver, its projection ill-conditioned
-            fine = unit * 1e-3
-            relax[bad] = _least_violation(A0[..., bad], b0[..., bad], r0[bad], lin, fine)
+            for chunk in bad.split(max(1, step // _SECTIONS)):  # sections multiply the memory
+                relax[chunk] = _least_violation(A0[..., chunk], b0[..., chunk], r0[chunk], lin,
+                                                fine)
             sets[:, bad], on_sphere[bad], _ = search(bad, torch.float64, fine, relax * lin)
         fix = (redo | ~found).nonzero().squeeze(-1)
     if len(fix):
