@@ -403,8 +403,7 @@ def main(argv: list[str] | None = None) -> dict:
         "scaling": lambda: bench_scaling(
             env_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64],
             shield_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64, 128, 256], k_nearest=4,
-            all_pairs_max=8 if quick else 64, envs=16 if quick else 64,
-            steps=3 if quick else 10, repeats=3),
+            all_pairs_max=8 if quick else 32, envs=16, steps=3 if quick else 5, repeats=3),
         "training": lambda: bench_training(["patrol_cbf", "patrol_maddpg"],
                                            episodes=50 if quick else 500, full_run=args.full_run),
     }

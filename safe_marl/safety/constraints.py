@@ -101,7 +101,8 @@ def collision_rows(
 
     Returns:
         ``(A, b, mask, out_of_domain)`` with ``A [*B, n, K, d]``, ``b`` and ``mask``
-        ``[*B, n, K]`` (rows ordered: other agents, obstacles, walls) and ``out_of_domain``
+        ``[*B, n, K]`` (rows ordered: other agents, obstacles, walls; with ``k_nearest`` the
+        ``k`` nearest agents and obstacles, nearest first, then walls) and ``out_of_domain``
         ``[*B, n]``: some seen entity is already closer than the barrier's domain allows; its row
         then demands full acceleration away from it (``row . a <= -a_max`` along the separating
         direction).
@@ -141,10 +142,13 @@ def collision_rows(
     entity_gap = torch.cat(gaps, -1) if gaps else position.new_zeros(*batch, n, 0)
     entity_seen = entity_gap <= cfg.sensing_radius
     if cfg.k_nearest is not None and entity_gap.shape[-1] > cfg.k_nearest:
+        # keep only the k nearest entities' rows (gathered, not masked: the QP's cost grows
+        # with its row count, so the per-agent cost stays flat however many agents there are)
         nearest = entity_gap.masked_fill(~entity_seen, float("inf")).topk(
             cfg.k_nearest, dim=-1, largest=False).indices
-        chosen = torch.zeros_like(entity_seen).scatter_(-1, nearest, True)
-        entity_seen &= chosen
+        rows = [torch.cat(rows, -2).gather(-2, nearest.unsqueeze(-1).expand(*nearest.shape, d))]
+        rhs, domain = ([torch.cat(x, -1).gather(-1, nearest)] for x in (rhs, domain))
+        entity_seen = entity_seen.gather(-1, nearest)
     seen.append(entity_seen)
 
     if arena_half_size is not None:
