@@ -22,7 +22,6 @@ import math
 import os
 import platform
 import pstats
-import resource
 import statistics
 import subprocess
 import sys
@@ -322,13 +321,15 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
         for experiment in experiments:
             with tempfile.TemporaryDirectory() as tmp:
                 start = time.perf_counter()
-                subprocess.run([sys.executable, "train.py", f"+experiment={experiment}",
-                                f"hydra.run.dir={tmp}"], check=True, capture_output=True,
-                               cwd=CONF_DIR.parent)
+                child = subprocess.Popen([sys.executable, "train.py", f"+experiment={experiment}",
+                                          f"hydra.run.dir={tmp}"], cwd=CONF_DIR.parent,
+                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                _, status, usage = os.wait4(child.pid, 0)  # this child's own peak memory
                 wall = time.perf_counter() - start
+            if status:
+                raise RuntimeError(f"train.py +experiment={experiment} failed ({status})")
             out.append(dict(experiment=experiment, episodes=5000, wall_s=wall,
-                            peak_rss_mb=resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-                            / 1024))
+                            peak_rss_mb=usage.ru_maxrss / 1024))
     return out
 
 

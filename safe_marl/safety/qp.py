@@ -10,7 +10,7 @@ found in two exact steps, neither iterative:
    the current point, so they are solved for all rows at once, as elementwise tensor operations
    on the whole batch, and only the cheap choice runs row by row. It yields the active set: at
    most ``d`` rows, with or without the norm bound.
-2. **Closed form** of that active set (:func:`_candidates`, float64, with autograd):
+2. **Closed form** of that active set (:func:`_closed_form`, float64, with autograd):
 
    - rows only: the projection of ``u_hat`` onto the affine set ``{A_S u = b_S}``,
      ``q = u_hat - A_S^T (A_S A_S^T)^{-1} (A_S u_hat - b_S)``;
@@ -97,14 +97,14 @@ def _gram_adjugate(g: Tensor) -> tuple[Tensor, Tensor]:
     raise ValueError(f"the exact safety QP supports action dimension 2 or 3, got {d}")
 
 
-def _candidates(
+def _active_set_solution(
     u_hat: Tensor, A_S: Tensor, b_S: Tensor, pad: Tensor, on_sphere: Tensor, radius: Tensor
-) -> tuple[Tensor, Tensor]:
-    """Closed-form candidate of each active set (module docstring) and whether it exists.
+) -> Tensor:
+    """Closed-form solution of each active set (module docstring).
 
     ``u_hat`` ``[d, ...]``; ``A_S`` ``[d_slots, d, ...]`` with padded slots zero and flagged by
     ``pad`` ``[d_slots, ...]``; ``b_S`` ``[d_slots, ...]``; ``on_sphere``, ``radius`` ``[...]``
-    (broadcastable). Returns ``u`` ``[d, ...]`` and ``exists`` ``[...]``.
+    (broadcastable). Returns ``u`` ``[d, ...]``.
     """
     eps = _MIN_DET[u_hat.dtype]
     d = A_S.shape[0]
@@ -125,8 +125,7 @@ def _candidates(
     rho = torch.where(use, rho2, torch.ones_like(rho2)).sqrt()
     w_norm = torch.where(use, w2, torch.ones_like(w2)).sqrt()
     u = torch.where(use, c + (rho / w_norm) * w, q)
-    exists = (det > eps) & (~on_sphere | (rho2 >= 0))
-    return u, exists
+    return u
 
 
 def _tolerance(u_hat: Tensor, radius: Tensor, unit: float) -> Tensor:
@@ -313,7 +312,7 @@ def _closed_form(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tens
                  on_sphere: Tensor) -> Tensor:
     """The solution ``[d, N]`` of each instance's active set (differentiable)."""
     A_S, b_S, pad = _slot_rows(A, b, sets)
-    return _candidates(u_hat, A_S, b_S, pad, on_sphere, radius)[0]
+    return _active_set_solution(u_hat, A_S, b_S, pad, on_sphere, radius)
 
 
 def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tensor,
