@@ -67,8 +67,8 @@ def _dot(x: Tensor, y: Tensor) -> Tensor:
     """Inner product over the leading (component) dimension, unrolled: a reduction over a
     dimension of size 2 or 3 runs several times slower than the two or three products."""
     out = x[0] * y[0]
-    for i in range(1, max(len(x), len(y))):
-        out = out + x[i if len(x) > 1 else 0] * y[i if len(y) > 1 else 0]
+    for i in range(1, len(x)):
+        out = out + x[i] * y[i]
     return out
 
 
