@@ -438,9 +438,11 @@ def solve_safety_qp(
     relax = torch.zeros_like(r_c)
     lin = (torch.arange(k, device=A.device) < k_lin).to(A.dtype).unsqueeze(-1)  # 0 on box rows
 
-    def search(idx: Tensor, dtype: torch.dtype, tol_unit: float, shift: Tensor | float = 0.0
+    def search(idx: Tensor, dtype: torch.dtype, tol_unit: float, b_idx: Tensor | None = None
                ) -> tuple[Tensor, Tensor, Tensor]:
-        x = [t[..., idx].to(dtype).contiguous() for t in (u0, A0, b0 + shift, r0)]
+        """Search instances ``idx`` in ``dtype``, with right sides ``b_idx`` if given."""
+        b_idx = b0[..., idx] if b_idx is None else b_idx
+        x = [t.to(dtype).contiguous() for t in (u0[..., idx], A0[..., idx], b_idx, r0[idx])]
         return _search(*x, _tolerance(x[0], x[-1], tol_unit), compile and dtype == out_dtype)
 
     with torch.no_grad():
@@ -470,11 +472,12 @@ def solve_safety_qp(
             for chunk in bad.split(max(1, step // _SECTIONS)):  # sections multiply the memory
                 relax[chunk] = _least_violation(A0[..., chunk], b0[..., chunk], r0[chunk], lin,
                                                 fine)
-            sets[:, bad], on_sphere[bad], _ = search(bad, torch.float64, fine, relax * lin)
+            sets[:, bad], on_sphere[bad], _ = search(bad, torch.float64, fine,
+                                                     b0[..., bad] + relax[bad] * lin)
         fix = (redo | ~found).nonzero().squeeze(-1)
     if len(fix):
         u = u.index_copy(1, fix, _closed_form(
-            u_c[:, fix], A_c[..., fix], (b_c + relax * lin)[:, fix], r_c[fix], sets[:, fix],
+            u_c[:, fix], A_c[..., fix], b_c[:, fix] + relax[fix] * lin, r_c[fix], sets[:, fix],
             on_sphere[fix]))
     return QPSolution(
         action=u.T.reshape(*batch, d).to(out_dtype),
