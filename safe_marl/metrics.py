@@ -11,14 +11,16 @@ def episode_stats(rollout: TensorDictBase, checkin_agents: list[int]) -> dict[st
     per env, ``T`` = episode length). Every value has shape ``[E]``.
 
     A *collision episode* has at least one step where some agent's gap is ``<= d_s`` (Table I).
+    Rewards are the paper's (eqs. 19-20); ``training_reward`` adds the progress shaping.
     Violation counts are agent-steps by kind; check-ins are the last agent-wise
     ``targets_reached`` of the ``checkin_agents`` (Patrolman II), summed.
     """
     nxt = rollout["next"]
     agents = nxt["agents"]
-    reward = agents["reward"].squeeze(-1)  # [E, T, n]
+    reward = agents["task_reward"].squeeze(-1)  # [E, T, n], eqs. 19-20 without shaping
     stats = {
         "total_reward": reward.sum((1, 2)),
+        "training_reward": agents["reward"].sum((1, 2, 3)),
         "collision": nxt["collision"].any(1).squeeze(-1),
         "collision_steps": nxt["collision"].sum((1, 2)),
     }

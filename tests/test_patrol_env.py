@@ -259,6 +259,29 @@ def test_patrol_reward_pure_function():
     assert r.tolist() == [[150.0, 50.0]]
 
 
+def test_progress_shaping_pays_distance_closed_and_keeps_the_task_reward():
+    env = make_env(reward_progress=10.0)
+    # both agents at rest, far from everything; agent 0 heads straight at its target with
+    # a = 1 along +x: it moves a dt^2 / 2 = 0.005 closer; agent 1 accelerates away (-y)
+    place(env, [[0.2, 0.2], [-0.2, -0.2]], obstacles=OBSTACLES_FAR,
+          target=[[0.6, 0.2], [-0.2, 0.3]])
+    out = step(env, [[1.0, 0.0], [0.0, -1.0]])
+    assert out["agents", "task_reward"][0, :, 0].tolist() == pytest.approx([200.0, 200.0])
+    assert rewards(out) == pytest.approx([200.0 + 10 * 0.005, 200.0 - 10 * 0.005], abs=1e-4)
+    # after a reset the entry exists and is zero (the observation spec holds it)
+    assert env.reset()["agents", "task_reward"].abs().sum().item() == 0.0
+
+
+def test_progress_reward_pure_function():
+    before, after = torch.tensor([1.0, 0.5]), torch.tensor([0.8, 0.7])
+    assert patrol_task.progress_reward(before, after, 5.0).tolist() == pytest.approx([1.0, -1.0])
+
+
+def test_reward_progress_must_be_finite():
+    with pytest.raises(ValueError, match="reward_progress"):
+        PatrolConfig(reward_progress=float("nan"))
+
+
 # ---------------------------------------------------------------------------------- 4. check-ins
 def test_checkin_points_are_visited_in_order_and_cycle():
     env = make_env()

@@ -42,6 +42,9 @@ class PatrolConfig:
     reward_collision: float = -50.0
     reward_safe: float = 50.0
     reward_checkin: float = 100.0
+    #: progress shaping (not in the paper): this times the distance an agent closed to its
+    #: current target in the step is added to its training reward; 0 gives eqs. 19-20 alone
+    reward_progress: float = 0.0
     #: extra gap, beyond ``d_s``, of random initial positions and waypoints
     start_clearance: float = 0.05
 
@@ -63,6 +66,9 @@ class PatrolConfig:
         for name in ("d_s", "start_clearance"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PatrolConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not math.isfinite(self.reward_progress):
+            raise ValueError(f"PatrolConfig.reward_progress must be finite, got "
+                             f"{self.reward_progress!r}")
         for name in ("n_agents", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PatrolConfig.{name} must be >= 1, got {getattr(self, name)!r}")

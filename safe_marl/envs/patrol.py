@@ -84,6 +84,8 @@ class PatrolEnv(EnvBase):
             violation_obstacle=Binary(shape=(*B, n, 1), **flag),
             violation_wall=Binary(shape=(*B, n, 1), **flag),
             targets_reached=Unbounded((*B, n, 1), device=self.device, dtype=torch.long),
+            # the step's eqs. 19-20 reward without the optional progress shaping (0 at reset)
+            task_reward=Unbounded((*B, n, 1), **f),
             shape=(*B, n),
         )
         obstacles = Composite(
@@ -193,6 +195,7 @@ class PatrolEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
         acceleration = physics.clip_to_norm(self._validated_action(tensordict), cfg.a_max)
+        distance_before = (self.position - self.target).norm(dim=-1)
         p, v = physics.double_integrator_step(self.position, self.velocity, acceleration, cfg.dt)
         self.position, self.velocity = physics.wall_contact(
             p, v, cfg.arena_half_size, cfg.agent_radius
@@ -200,17 +203,18 @@ class PatrolEnv(EnvBase):
         self.step_count += 1
 
         gaps = self._gaps()
-        checked_in = self.is_checkin_agent & (
-            (self.position - self.target).norm(dim=-1) <= cfg.d_c
-        )
+        distance = (self.position - self.target).norm(dim=-1)
+        checked_in = self.is_checkin_agent & (distance <= cfg.d_c)
         entity_gaps = torch.cat(gaps[:2], -1)
-        reward = patrol_task.patrol_reward(
+        task_reward = patrol_task.patrol_reward(
             entity_gaps, entity_gaps <= cfg.sensing_radius, checked_in, cfg.d_s,
             cfg.reward_collision, cfg.reward_safe, cfg.reward_checkin,
         )
-        self._advance_targets(checked_in)
+        reward = task_reward + patrol_task.progress_reward(distance_before, distance,
+                                                           cfg.reward_progress)
+        self._advance_targets(distance, checked_in)
 
-        out = self._observe(acceleration, gaps)
+        out = self._observe(acceleration, gaps, task_reward)
         out.set((GROUP, "reward"), reward.unsqueeze(-1))
         truncated = (self.step_count >= cfg.max_steps).unsqueeze(-1)
         terminated = torch.zeros_like(truncated)
@@ -221,11 +225,8 @@ class PatrolEnv(EnvBase):
         out.set((GROUP, "truncated"), truncated.unsqueeze(-1).expand(expand).clone())
         return out
 
-    def _advance_targets(self, checked_in: torch.Tensor) -> None:
-        cfg = self.config
-        waypoint_reached = ~self.is_checkin_agent & (
-            (self.position - self.target).norm(dim=-1) <= cfg.d_c
-        )
+    def _advance_targets(self, distance: torch.Tensor, checked_in: torch.Tensor) -> None:
+        waypoint_reached = ~self.is_checkin_agent & (distance <= self.config.d_c)
         reached = checked_in | waypoint_reached
         self.targets_reached += reached
         self.checkin_index += checked_in
@@ -247,8 +248,8 @@ class PatrolEnv(EnvBase):
         )
 
     def _observe(self, acceleration: torch.Tensor,
-                 gaps: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
-                 ) -> TensorDictBase:
+                 gaps: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+                 task_reward: torch.Tensor | None = None) -> TensorDictBase:
         cfg = self.config
         gap_agents, gap_obstacles, gap_walls = self._gaps() if gaps is None else gaps
         hit_agent, hit_obstacle, hit_wall, pairs = physics.violations(
@@ -271,6 +272,8 @@ class PatrolEnv(EnvBase):
             violation_obstacle=hit_obstacle.unsqueeze(-1),
             violation_wall=hit_wall.unsqueeze(-1),
             targets_reached=self.targets_reached.unsqueeze(-1).clone(),
+            task_reward=(task_reward.unsqueeze(-1) if task_reward is not None
+                         else self.position.new_zeros(*B, n, 1)),
             batch_size=(*B, n),
         )
         obstacles = TensorDict(position=self.obstacle_position.clone(),

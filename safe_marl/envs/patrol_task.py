@@ -40,6 +40,18 @@ def patrol_reward(
     return (per_entity * nearby).sum(-1)
 
 
+def progress_reward(distance_before: Tensor, distance_after: Tensor, scale: float) -> Tensor:
+    """Shaping term added to eqs. 19-20 (ours, not the paper's): ``scale`` times the distance an
+    agent closed to its current target during the step.
+
+    Over a leg to one target it sums to ``scale`` times the net distance closed (the undiscounted
+    potential-based shaping of Ng, Harada and Russell, 1999, with potential ``-scale * distance``),
+    so it guides agents towards their targets without paying for detours or loops. Eq. 20's
+    check-in bonus stays the only reward for reaching one.
+    """
+    return scale * (distance_before - distance_after)
+
+
 def local_observation(
     position: Tensor,
     velocity: Tensor,
