@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from tensordict import NestedKey
 from tensordict.nn import TensorDictModule
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import Compose, EnvBase, TransformedEnv
 
 from safe_marl.config import ShieldConfig
 from safe_marl.envs import PatrolConfig, PatrolEnv
-from safe_marl.safety import CBFSafetyFilter, CBFShield, make_safety_module
+from safe_marl.safety import CBFSafetyFilter, CBFShield, delayed_states, make_safety_module
 
 #: the neighbours' accelerations ``cooperation="observed"`` reads: last step's applied ones
 NEIGHBOUR_ACCELERATION = ("agents", "applied_acceleration")
@@ -23,8 +24,17 @@ def make_safety_filter(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> CBFSa
                            compile=shield_cfg.compile)
 
 
-def _neighbour_key(shield_cfg: ShieldConfig) -> tuple[str, str] | None:
-    return NEIGHBOUR_ACCELERATION if shield_cfg.barrier.cooperation == "observed" else None
+def shield_state_keys(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> dict[str, NestedKey]:
+    """The optional entries the shield reads, as :func:`make_safety_module` keywords."""
+    keys: dict[str, NestedKey] = {}
+    if shield_cfg.barrier.cooperation == "observed":
+        keys["neighbour_acceleration_key"] = NEIGHBOUR_ACCELERATION
+    if env_cfg.noncooperative_agents and shield_cfg.noncooperative_barrier:
+        keys["noncooperative_key"] = ("agents", "noncooperative")
+    if shield_cfg.sensing_delay:
+        keys["neighbour_position_key"] = ("agents", "perceived_position")
+        keys["neighbour_velocity_key"] = ("agents", "perceived_velocity")
+    return keys
 
 
 def make_env(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, num_envs: int, seed: int,
@@ -34,7 +44,9 @@ def make_env(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, num_envs: int, see
     if not shield_cfg.enabled:
         return env
     shield = CBFShield(make_safety_filter(env_cfg, shield_cfg),
-                       neighbour_acceleration_key=_neighbour_key(shield_cfg))
+                       **shield_state_keys(env_cfg, shield_cfg))
+    if shield_cfg.sensing_delay:
+        return TransformedEnv(env, Compose(delayed_states(shield_cfg.sensing_delay), shield))
     return TransformedEnv(env, shield)
 
 
@@ -42,4 +54,4 @@ def make_differentiable_shield(env_cfg: PatrolConfig, shield_cfg: ShieldConfig
                                ) -> TensorDictModule:
     """The same safety layer as a differentiable ``TensorDictModule`` for the actor loss."""
     return make_safety_module(make_safety_filter(env_cfg, shield_cfg),
-                              neighbour_acceleration_key=_neighbour_key(shield_cfg))
+                              **shield_state_keys(env_cfg, shield_cfg))

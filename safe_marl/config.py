@@ -25,6 +25,11 @@ class ShieldConfig:
     differentiable: bool = False
     #: run the QP search through torch.compile (faster on large batches; compiles for ~10-30 s)
     compile: bool = False
+    #: use the non-cooperative barrier against the env's non-cooperative agents (false: treat
+    #: them as cooperative, the comparison of README "Non-cooperative agents")
+    noncooperative_barrier: bool = True
+    #: steps by which each agent perceives the other agents' states late (0: no delay)
+    sensing_delay: int = 0
 
     def __post_init__(self) -> None:
         if self.learn_from not in ("safe", "nominal"):
@@ -33,6 +38,8 @@ class ShieldConfig:
         if self.learn_from == "nominal" and self.differentiable:
             raise ValueError("shield.learn_from=nominal with shield.differentiable=true would fit "
                              "the critic on nominal actions but train the actor at safe ones")
+        if self.sensing_delay < 0:
+            raise ValueError(f"shield.sensing_delay must be >= 0 steps, got {self.sensing_delay}")
         if self.bound not in ("norm", "box"):
             raise ValueError(f"shield.bound must be 'norm' or 'box', got {self.bound!r}")
 

@@ -20,7 +20,7 @@ from tensordict import TensorDictBase
 from safe_marl.builders import make_env
 from safe_marl.config import ShieldConfig
 from safe_marl.envs import PatrolConfig
-from safe_marl.envs.physics import clip_to_norm
+from safe_marl.envs.physics import agent_agent_gaps, agent_obstacle_gaps, clip_to_norm, wall_gaps
 from safe_marl.safety import BarrierConfig
 
 
@@ -47,16 +47,23 @@ def random_policy(td: TensorDictBase, a_max: float, generator: torch.Generator) 
     return a_max * radius * a / a.norm(dim=-1, keepdim=True)
 
 
-def measure(n_agents: int, policy: str, shield: bool, agent_steps: int, barrier: BarrierConfig,
+def measure(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, agent_steps: int,
             num_envs: int = 512, seed: int = 0) -> dict:
-    """Run episodes until ``agent_steps`` agent-steps; count violating agent-steps by kind."""
-    env_cfg = PatrolConfig(n_agents=n_agents, checkin_agents=[n_agents - 1], random_obstacles=True)
-    env = make_env(env_cfg, ShieldConfig(enabled=shield, barrier=barrier), num_envs, seed)
-    a_max = env_cfg.a_max
+    """Run episodes until ``agent_steps`` agent-steps of the env's *cooperative* agents (those
+    not in ``env_cfg.noncooperative_agents``); count their violating agent-steps by kind:
+    ``agent`` (another cooperative agent), ``noncooperative`` (a non-cooperative agent),
+    ``obstacle`` and ``wall``. Also the minimal gaps, the fastest cooperative agent and the
+    shield's fallback counts."""
+    env = make_env(env_cfg, shield_cfg, num_envs, seed)
+    a_max, r, d_s = env_cfg.a_max, env_cfg.agent_radius, env_cfg.d_s
+    cooperative = torch.ones(env_cfg.n_agents, dtype=torch.bool)
+    cooperative[list(env_cfg.noncooperative_agents)] = False
     generator = torch.Generator().manual_seed(seed)
-    totals = dict(agent_agent=0, agent_obstacle=0, agent_wall=0, infeasible=0, out_of_domain=0,
-                  intervened=0)
-    steps, violating, min_gap, start = 0, 0, float("inf"), time.perf_counter()
+    kinds = ("agent", "noncooperative", "obstacle", "wall")
+    totals = {k: 0 for k in (*kinds, "infeasible", "out_of_domain", "intervened")}
+    steps, violating, start = 0, 0, time.perf_counter()
+    min_gap = dict.fromkeys(kinds, float("inf"))
+    max_speed = 0.0
     td = env.reset()
     while steps < agent_steps:
         action = (nearest_entity_policy(td, a_max) if policy == "nearest"
@@ -64,21 +71,41 @@ def measure(n_agents: int, policy: str, shield: bool, agent_steps: int, barrier:
         td["agents", "action"] = clip_to_norm(action, a_max)
         td = env.step(td)
         nxt = td["next", "agents"]
-        for kind in ("agent", "obstacle", "wall"):
-            totals[f"agent_{kind}"] += int(nxt[f"violation_{kind}"].sum())
-        if shield:
-            totals["infeasible"] += int(nxt["shield_infeasible"].sum())
-            totals["out_of_domain"] += int(nxt["shield_out_of_domain"].sum())
-            totals["intervened"] += int(nxt["shield_intervened"].sum())
-        violating += (nxt["violation_agent"] | nxt["violation_obstacle"]
-                      | nxt["violation_wall"]).sum()
-        min_gap = min(min_gap, float(nxt["min_gap"].min()))
-        steps += nxt.numel()
+        p = nxt["position"][..., cooperative, :]
+        to_agents = agent_agent_gaps(nxt["position"], r)[..., cooperative, :]
+        gaps = {"agent": to_agents[..., cooperative],
+                "noncooperative": to_agents[..., ~cooperative],
+                "obstacle": agent_obstacle_gaps(p, r, td["next", "obstacles", "position"],
+                                                td["next", "obstacles", "radius"]),
+                "wall": wall_gaps(p, r, env_cfg.arena_half_size)}
+        hit = torch.zeros(p.shape[:-1], dtype=torch.bool)
+        for kind, gap in gaps.items():
+            close = (gap <= d_s).any(-1)
+            totals[kind] += int(close.sum())
+            hit |= close
+            if gap.numel():
+                min_gap[kind] = min(min_gap[kind], float(gap.min()))
+        if shield_cfg.enabled:
+            for key in ("infeasible", "out_of_domain", "intervened"):
+                totals[key] += int(nxt[f"shield_{key}"][..., cooperative, :].sum())
+        violating += int(hit.sum())
+        max_speed = max(max_speed, float(nxt["velocity"][..., cooperative, :].norm(dim=-1).max()))
+        steps += hit.numel()
         td = env.step_mdp(td) if not td["next", "done"].any() else env.reset()
-    return dict(n_agents=n_agents, policy=policy, shield=shield, agent_steps=steps,
-                violating_agent_steps=int(violating),
-                **{f"{k}_steps": v for k, v in totals.items()}, min_gap=min_gap,
+    return dict(n_agents=env_cfg.n_agents, policy=policy, shield=shield_cfg.enabled,
+                agent_steps=steps, violating_agent_steps=violating,
+                **{f"agent_{k}_steps": totals[k] for k in kinds},
+                **{f"{k}_steps": totals[k] for k in ("infeasible", "out_of_domain", "intervened")},
+                min_gap=min(min_gap.values()),
+                **{f"min_gap_{k}": v for k, v in min_gap.items()}, max_speed=max_speed,
                 seconds=time.perf_counter() - start)
+
+
+def stress_configs(n_agents: int, shield: bool, barrier: BarrierConfig
+                   ) -> tuple[PatrolConfig, ShieldConfig]:
+    """The stress test's env (random obstacles, the last agent checks in) and shield."""
+    return (PatrolConfig(n_agents=n_agents, checkin_agents=[n_agents - 1], random_obstacles=True),
+            ShieldConfig(enabled=shield, barrier=barrier))
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -106,7 +133,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for n in args.agents:
         for policy in args.policies:
             for shield in ([False] if not args.no_baseline else []) + [True]:
-                r = measure(n, policy, shield, args.agent_steps, barrier, args.num_envs)
+                r = measure(*stress_configs(n, shield, barrier), policy, args.agent_steps,
+                            args.num_envs)
                 rows.append(r)
                 print(f"{n:>6} {policy:>8} {str(shield):>6} {r['agent_steps']:>11} "
                       f"{r['violating_agent_steps']:>9} {r['agent_agent_steps']:>6} "

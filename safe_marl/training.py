@@ -19,7 +19,7 @@ from torchrl.record.loggers import get_logger
 from tqdm import tqdm
 
 from safe_marl.algorithms import make_maddpg
-from safe_marl.builders import make_differentiable_shield, make_env
+from safe_marl.builders import make_differentiable_shield, make_env, shield_state_keys
 from safe_marl.config import Config
 from safe_marl.metrics import episode_stats
 
@@ -37,12 +37,10 @@ def save_atomically(obj: object, path: Path) -> None:
 def _replay_keys(cfg: Config) -> list[NestedKey]:
     """What a transition keeps: observations, action, reward, done flags, and the safety state
     when the loss differentiates through the safety layer."""
-    state: list[tuple[str, str]] = [("agents", "observation")]
+    state: list[NestedKey] = [("agents", "observation")]
     if cfg.shield.enabled and cfg.shield.differentiable:
         state += [("agents", "position"), ("agents", "velocity"), ("obstacles", "position"),
-                  ("obstacles", "radius")]
-        if cfg.shield.barrier.cooperation == "observed":
-            state.append(("agents", "applied_acceleration"))
+                  ("obstacles", "radius"), *shield_state_keys(cfg.env, cfg.shield).values()]
     return [*state, ("agents", "action"), *(("next", *key) for key in state),
             *(("next", "agents", k) for k in ("reward", "done", "terminated"))]
 

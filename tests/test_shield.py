@@ -11,9 +11,9 @@ from torchrl.envs.utils import check_env_specs
 from safe_marl.envs import PatrolEnv
 from safe_marl.envs.physics import clip_to_norm
 from safe_marl.safety import BarrierConfig, CBFSafetyFilter, CBFShield, make_safety_module
-from safe_marl.safety.barriers import pair_barrier, wall_barrier
+from safe_marl.safety.barriers import noncooperative_barrier, pair_barrier, wall_barrier
 from safe_marl.safety.constraints import collision_rows
-from safe_marl.stress import measure
+from safe_marl.stress import measure, stress_configs
 
 
 def patrol_filter(env: PatrolEnv, **barrier) -> CBFSafetyFilter:
@@ -46,6 +46,39 @@ def test_pair_row_is_the_barrier_derivative(barrier):
     alpha = gamma * h**3 if barrier == "inverse" else gamma * h
     n = dp.norm(dim=-1)
     torch.testing.assert_close(rhs - (row * da).sum(-1), n * (h_dot + alpha), atol=1e-6, rtol=1e-6)
+
+
+def test_noncooperative_row_holds_for_every_admissible_other_acceleration():
+    """Row slack <= n (dh/dt + alpha(h)) for all ||a_b|| <= A_b (finite differences of h along
+    the true relative dynamics), with equality when b accelerates straight at a."""
+    g = torch.Generator().manual_seed(2)
+    f64 = dict(generator=g, dtype=torch.float64)
+    dp = torch.randn(400, 2, **f64) * 0.3
+    dp[:, 0] += 1.5
+    dv, a_a = torch.randn(400, 2, **f64) * 0.3, torch.randn(400, 2, **f64)
+    D, braking, A_b, gamma = torch.tensor(0.3, dtype=torch.float64), torch.tensor(
+        1.0, dtype=torch.float64), 0.4, 0.7
+    row, rhs, h, ok = noncooperative_barrier(dp, dv, D, braking, A_b, gamma, "inverse")
+    assert ok.all()
+    n = dp.norm(dim=-1, keepdim=True)
+    h_of = lambda p, v: noncooperative_barrier(p, v, D, braking, A_b, gamma, "inverse")[2]  # noqa: E731
+    direction = torch.randn(400, 2, **f64)
+    random_b = A_b * torch.rand(400, 1, **f64) * direction / direction.norm(dim=-1, keepdim=True)
+    for a_b, tight in ((random_b, False), (A_b * dp / n, True)):
+        da, eps = a_a - a_b, 1e-6
+        h_dot = (h_of(dp + eps * dv, dv + eps * da) - h_of(dp - eps * dv, dv - eps * da)) / (
+            2 * eps)
+        truth, slack = n[:, 0] * (h_dot + gamma * h**3), rhs - (row * a_a).sum(-1)
+        if tight:
+            torch.testing.assert_close(slack, truth, atol=1e-6, rtol=1e-6)
+        else:
+            assert (slack <= truth + 1e-6).all() and (slack < truth - 1e-3).any()
+    # feasibility: where h >= 0, full braking away from b (a_max = braking here) meets the row
+    full_brake = braking * dp / n
+    assert (h >= 0).sum() > 100
+    assert ((row * full_brake).sum(-1)[h >= 0] <= rhs[h >= 0] + 1e-9).all()
+    with pytest.raises(ValueError, match="braking capacity"):
+        noncooperative_barrier(dp, dv, D, braking, 1.0, gamma, "inverse")
 
 
 def test_wall_row_is_the_barrier_derivative():
@@ -186,8 +219,10 @@ def test_safety_module_is_differentiable_end_to_end():
 def test_adversarial_nominal_actions_never_violate(n_agents):
     """CI-sized version of ``python -m safe_marl.stress`` (>= 50,000 agent-steps in total)."""
     barrier = BarrierConfig()
-    shielded_run = measure(n_agents, "nearest", True, 25_000, barrier, num_envs=256, seed=7)
-    baseline = measure(n_agents, "nearest", False, 25_000, barrier, num_envs=256, seed=7)
+    shielded_run = measure(*stress_configs(n_agents, True, barrier), "nearest", 25_000,
+                           num_envs=256, seed=7)
+    baseline = measure(*stress_configs(n_agents, False, barrier), "nearest", 25_000,
+                       num_envs=256, seed=7)
     assert shielded_run["violating_agent_steps"] == 0, shielded_run
     assert shielded_run["min_gap"] > 0.075
     assert baseline["violating_agent_steps"] > 1000, baseline

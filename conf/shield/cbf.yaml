@@ -4,6 +4,8 @@ bound: norm
 learn_from: safe          # Algorithm 1: the critic learns from the applied (safe) action
 differentiable: false     # true: the actor loss differentiates through the safety layer
 compile: false            # true: torch.compile the QP search (faster on large batches)
+noncooperative_barrier: true  # false: treat the env's non-cooperative agents as cooperative
+sensing_delay: 0          # steps by which agents perceive each other late
 barrier:
   d_s: ${env.d_s}
   gamma: 1.0              # Gamma of dB/dt <= Gamma / B (eq. 7)
@@ -12,3 +14,6 @@ barrier:
   braking_fraction: 0.5   # share of a_max each barrier may use for braking
   cooperation: split      # Wang-Ames-Egerstedt responsibility split; "observed" uses a_b
   sensing_radius: ${env.sensing_radius}
+  noncooperative_a_max: ${env.noncooperative_a_max}  # assumed bound of non-cooperative agents
+  neighbour_lag: 0.0      # seconds of constant-velocity prediction of perceived neighbours
+  neighbour_margin: 0.0   # extra distance to neighbours (absorbs the prediction error)

@@ -32,8 +32,14 @@ class PatrolConfig:
                                  [0.0, 0.05]]
     )
     arena_half_size: float = 1.0
+    #: agents, obstacles and waypoints are placed in ``[-s, s]^d`` (default: the whole arena);
+    #: a large arena around a small spawn area is open space
+    spawn_half_size: float | None = None
     agent_radius: float = 0.05
     a_max: float = 1.0
+    #: speed cap (velocities longer than this are scaled down after each step, like VMAS's
+    #: ``max_speed``); ``None``: the paper's uncapped double integrator
+    v_max: float | None = None
     dt: float = 0.1
     max_steps: int = 100
     d_s: float = 0.075
@@ -47,9 +53,20 @@ class PatrolConfig:
     reward_progress: float = 0.0
     #: extra gap, beyond ``d_s``, of random initial positions and waypoints
     start_clearance: float = 0.05
+    #: agents that ignore their actions and follow a scripted policy (beyond the paper):
+    #: ``pursuer`` chases the nearest cooperative agent, ``random`` accelerates at random
+    noncooperative_agents: list[int] = field(default_factory=list)
+    noncooperative_policy: str = "pursuer"
+    #: acceleration bound of the non-cooperative agents
+    noncooperative_a_max: float = 0.25
 
     def __post_init__(self) -> None:
         self.validate()
+
+    @property
+    def spawn(self) -> float:
+        """Half size of the placement area."""
+        return self.arena_half_size if self.spawn_half_size is None else self.spawn_half_size
 
     @property
     def dim(self) -> int:
@@ -63,6 +80,13 @@ class PatrolConfig:
             if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
                 raise ValueError(f"PatrolConfig.{name} must be a finite number > 0, "
                                  f"got {getattr(self, name)!r}")
+        if self.v_max is not None and not 0 < self.v_max < math.inf:
+            raise ValueError(f"PatrolConfig.v_max must be a finite number > 0 or None, got "
+                             f"{self.v_max!r}")
+        if self.spawn_half_size is not None and not 0 < self.spawn_half_size <= \
+                self.arena_half_size:
+            raise ValueError(f"PatrolConfig.spawn_half_size must be in (0, arena_half_size], "
+                             f"got {self.spawn_half_size!r}")
         for name in ("d_s", "start_clearance"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PatrolConfig.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -77,6 +101,19 @@ class PatrolConfig:
         if any(not 0 <= i < self.n_agents for i in self.checkin_agents):
             raise ValueError(f"PatrolConfig.checkin_agents {list(self.checkin_agents)} must index "
                              f"agents 0..{self.n_agents - 1}")
+        if any(not 0 <= i < self.n_agents for i in self.noncooperative_agents):
+            raise ValueError(f"PatrolConfig.noncooperative_agents "
+                             f"{list(self.noncooperative_agents)} must index agents "
+                             f"0..{self.n_agents - 1}")
+        if len(set(self.noncooperative_agents)) >= self.n_agents:
+            raise ValueError("PatrolConfig.noncooperative_agents must leave at least one "
+                             "cooperative agent")
+        if self.noncooperative_policy not in ("pursuer", "random"):
+            raise ValueError("PatrolConfig.noncooperative_policy must be 'pursuer' or 'random', "
+                             f"got {self.noncooperative_policy!r}")
+        if not 0 < self.noncooperative_a_max < math.inf:
+            raise ValueError(f"PatrolConfig.noncooperative_a_max must be a finite number > 0, "
+                             f"got {self.noncooperative_a_max!r}")
         if not self.checkin_points or len({len(p) for p in self.checkin_points}) != 1:
             raise ValueError("PatrolConfig.checkin_points must be a non-empty list of equal-length "
                              "points")
@@ -92,7 +129,7 @@ class PatrolConfig:
                     "random_obstacles=true")
             if any(len(p) != self.dim for p in self.obstacle_positions):
                 raise ValueError(f"PatrolConfig.obstacle_positions must be {self.dim}-d points")
-        free_area = (2 * self.arena_half_size) ** self.dim
+        free_area = (2 * self.spawn) ** self.dim
         disc = math.pi * (self.agent_radius + self.d_s + self.start_clearance) ** 2
         blocked = self.n_obstacles * math.pi * (self.obstacle_radius + self.d_s) ** 2
         if self.n_agents * disc + blocked >= 0.5 * free_area:

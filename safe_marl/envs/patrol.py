@@ -55,6 +55,8 @@ class PatrolEnv(EnvBase):
         self.checkin_points = torch.tensor(cfg.checkin_points, **f)
         self.is_checkin_agent = torch.zeros(n, dtype=torch.bool, device=self.device)
         self.is_checkin_agent[list(cfg.checkin_agents)] = True
+        self.is_noncooperative = torch.zeros(n, dtype=torch.bool, device=self.device)
+        self.is_noncooperative[list(cfg.noncooperative_agents)] = True
         fixed = cfg.obstacle_positions if not cfg.random_obstacles else [[0.0] * d] * m
         self.obstacle_position = torch.tensor(fixed, **f).reshape(m, d).expand(num_envs, m, d)
         self.obstacle_position = self.obstacle_position.clone()
@@ -86,6 +88,8 @@ class PatrolEnv(EnvBase):
             targets_reached=Unbounded((*B, n, 1), device=self.device, dtype=torch.long),
             # the step's eqs. 19-20 reward without the optional progress shaping (0 at reset)
             task_reward=Unbounded((*B, n, 1), **f),
+            # scripted agents that ignore their actions (PatrolConfig.noncooperative_agents)
+            noncooperative=Binary(shape=(*B, n, 1), **flag),
             shape=(*B, n),
         )
         obstacles = Composite(
@@ -144,14 +148,14 @@ class PatrolEnv(EnvBase):
                 checkin_blockers = self.checkin_points.expand(count, *self.checkin_points.shape)
                 self.obstacle_position[mask] = patrol_task.sample_clear_points(
                     self.generator, count, cfg.n_obstacles, cfg.obstacle_radius,
-                    clearance + cfg.agent_radius, cfg.arena_half_size,
+                    clearance + cfg.agent_radius, cfg.spawn,
                     checkin_blockers,
                     torch.full(checkin_blockers.shape[:-1], cfg.d_c, device=self.device),
                 )
             obstacles_p, obstacles_r = self.obstacle_position[mask], self.obstacle_radius[mask]
             self.position[mask] = patrol_task.sample_clear_points(
                 self.generator, count, cfg.n_agents, cfg.agent_radius, clearance,
-                cfg.arena_half_size, obstacles_p, obstacles_r,
+                cfg.spawn, obstacles_p, obstacles_r,
             )
             self.velocity[mask] = 0.0
             self.checkin_index[mask] = 0
@@ -174,7 +178,7 @@ class PatrolEnv(EnvBase):
         count = int(mask.sum())
         waypoints = patrol_task.sample_clear_points(
             self.generator, count, cfg.n_agents, cfg.d_c, cfg.agent_radius + cfg.d_s,
-            cfg.arena_half_size - cfg.agent_radius, obstacles_p, obstacles_r,
+            cfg.spawn - cfg.agent_radius, obstacles_p, obstacles_r,
         )
         checkins = self.checkin_points[self.checkin_index[mask] % len(self.checkin_points)]
         return torch.where(self.is_checkin_agent.unsqueeze(-1), checkins, waypoints)
@@ -195,11 +199,16 @@ class PatrolEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
         acceleration = physics.clip_to_norm(self._validated_action(tensordict), cfg.a_max)
+        if cfg.noncooperative_agents:
+            acceleration = torch.where(self.is_noncooperative.unsqueeze(-1),
+                                       self._scripted_acceleration(), acceleration)
         distance_before = (self.position - self.target).norm(dim=-1)
         p, v = physics.double_integrator_step(self.position, self.velocity, acceleration, cfg.dt)
         self.position, self.velocity = physics.wall_contact(
             p, v, cfg.arena_half_size, cfg.agent_radius
         )
+        if cfg.v_max is not None:
+            self.velocity = physics.clip_to_norm(self.velocity, cfg.v_max)
         self.step_count += 1
 
         gaps = self._gaps()
@@ -224,6 +233,17 @@ class PatrolEnv(EnvBase):
         out.set((GROUP, "terminated"), terminated.unsqueeze(-1).expand(expand).clone())
         out.set((GROUP, "truncated"), truncated.unsqueeze(-1).expand(expand).clone())
         return out
+
+    def _scripted_acceleration(self) -> torch.Tensor:
+        """What the non-cooperative agents do instead of their actions."""
+        cfg = self.config
+        if cfg.noncooperative_policy == "pursuer":
+            return patrol_task.pursuit_acceleration(self.position, self.velocity,
+                                                    self.is_noncooperative,
+                                                    cfg.noncooperative_a_max)
+        return patrol_task.random_acceleration(self.generator, self.position.shape,
+                                               cfg.noncooperative_a_max, self.position.dtype,
+                                               self.device)
 
     def _advance_targets(self, distance: torch.Tensor, checked_in: torch.Tensor) -> None:
         waypoint_reached = ~self.is_checkin_agent & (distance <= self.config.d_c)
@@ -274,6 +294,7 @@ class PatrolEnv(EnvBase):
             targets_reached=self.targets_reached.unsqueeze(-1).clone(),
             task_reward=(task_reward.unsqueeze(-1) if task_reward is not None
                          else self.position.new_zeros(*B, n, 1)),
+            noncooperative=self.is_noncooperative.view(1, n, 1).expand(*B, n, 1).clone(),
             batch_size=(*B, n),
         )
         obstacles = TensorDict(position=self.obstacle_position.clone(),

@@ -52,6 +52,39 @@ def progress_reward(distance_before: Tensor, distance_after: Tensor, scale: floa
     return scale * (distance_before - distance_after)
 
 
+def pursuit_acceleration(
+    position: Tensor, velocity: Tensor, pursuer: Tensor, a_max: float, lead: float = 0.5
+) -> Tensor:
+    """A scripted non-cooperative agent: full acceleration ``a_max`` towards the nearest agent
+    that is not a pursuer, steered by ``dp + lead dv`` (relative position and velocity of the
+    target) so that it closes in instead of orbiting.
+
+    Args:
+        position, velocity: ``[*B, n, d]``.
+        pursuer: ``[n]`` bool, which agents pursue (at least one agent must not).
+
+    Returns:
+        ``[*B, n, d]`` accelerations (rows of non-pursuers are zero).
+    """
+    rel_p = position.unsqueeze(-3) - position.unsqueeze(-2)  # [*B, i, j, d]: p_j - p_i
+    rel_v = velocity.unsqueeze(-3) - velocity.unsqueeze(-2)
+    distance = rel_p.norm(dim=-1).masked_fill(pursuer, float("inf"))  # only non-pursuers
+    nearest = distance.argmin(-1)[..., None, None].expand(*position.shape[:-1], 1,
+                                                          position.shape[-1])
+    aim = (rel_p.gather(-2, nearest) + lead * rel_v.gather(-2, nearest)).squeeze(-2)
+    accel = a_max * aim / aim.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    return accel * pursuer.unsqueeze(-1)
+
+
+def random_acceleration(generator: torch.Generator, shape: torch.Size, a_max: float,
+                        dtype: torch.dtype, device: torch.device) -> Tensor:
+    """Accelerations uniform in the ball ``||a|| <= a_max``, ``shape = [*B, n, d]``."""
+    direction = torch.randn(shape, generator=generator, dtype=dtype, device=device)
+    radius = torch.rand(*shape[:-1], 1, generator=generator, dtype=dtype,
+                        device=device) ** (1 / shape[-1])
+    return a_max * radius * direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
 def local_observation(
     position: Tensor,
     velocity: Tensor,

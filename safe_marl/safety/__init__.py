@@ -2,7 +2,12 @@
 
 from safe_marl.safety.constraints import BarrierConfig, collision_rows
 from safe_marl.safety.qp import QPSolution, solve_safety_qp
-from safe_marl.safety.shield import CBFSafetyFilter, CBFShield, make_safety_module
+from safe_marl.safety.shield import (
+    CBFSafetyFilter,
+    CBFShield,
+    delayed_states,
+    make_safety_module,
+)
 
 __all__ = [
     "BarrierConfig",
@@ -10,6 +15,7 @@ __all__ = [
     "CBFShield",
     "QPSolution",
     "collision_rows",
+    "delayed_states",
     "make_safety_module",
     "solve_safety_qp",
 ]

@@ -60,6 +60,42 @@ def pair_barrier(
     return -dp, rhs, h, in_domain
 
 
+def noncooperative_barrier(
+    dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, other_a_max: float, gamma: float,
+    barrier: str,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Barrier against a moving entity that does not cooperate (ours, beyond the paper).
+
+    Entity ``b`` has velocity ``v_b`` (in ``dv``) and an unknown acceleration with
+    ``||a_b|| <= other_a_max = A_b``. Agent ``a`` alone must brake, against ``b`` accelerating
+    towards it, so only ``A = braking - A_b`` is braking capacity:
+
+        h = dp.dv / n + sqrt(2 A (n - D))
+
+    Along ``p' = v, v' = a``, ``n dh/dt = dp.(a_a - a_b) + ||dv||^2 - (dp.dv)^2 / n^2
+    + A dp.dv / sqrt(2 A (n - D))``. The worst ``a_b`` maximises ``dp.a_b`` at ``A_b n``, so
+    ``dh/dt >= -alpha(h)`` holds for every admissible ``a_b`` iff
+
+        -dp.a_a <= alpha(h) n + ||dv||^2 - (dp.dv)^2 / n^2 + A dp.dv / sqrt(2 A (n - D)) - A_b n
+
+    which is :func:`pair_barrier`'s row with braking ``A`` and ``A_b n`` taken off its right side.
+
+    Feasibility: with ``h >= 0`` the approach speed is at most ``sqrt(2 A (n - D))``, so the
+    right side is at least ``-(A + A_b) n = -braking n`` and full braking ``a_a = a_max dp / n``
+    satisfies the row whenever ``braking <= a_max``. It needs ``A > 0``: the agent must have
+    more braking authority than the pursuer has acceleration (``braking > A_b``).
+
+    Raises:
+        ValueError: if ``braking <= other_a_max`` somewhere (no braking capacity left).
+    """
+    capacity = braking - other_a_max
+    if not bool((capacity > 0).all()):
+        raise ValueError(f"noncooperative barrier needs braking capacity > the other's "
+                         f"acceleration bound {other_a_max}; got braking {braking}")
+    row, rhs, h, in_domain = pair_barrier(dp, dv, distance, capacity, gamma, barrier)
+    return row, rhs - other_a_max * dp.norm(dim=-1), h, in_domain
+
+
 def wall_barrier(
     normal: Tensor, gap: Tensor, velocity: Tensor, a_max: Tensor, d_s: float, gamma: float,
     barrier: str,

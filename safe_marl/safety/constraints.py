@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from safe_marl.safety.barriers import pair_barrier, wall_barrier
+from safe_marl.safety.barriers import noncooperative_barrier, pair_barrier, wall_barrier
 
 
 @dataclass
@@ -37,6 +37,13 @@ class BarrierConfig:
         sensing_radius: neighbours (agents, obstacles, walls) farther than this surface gap are
             not seen: their rows are masked.
         k_nearest: if set, keep only the ``k`` nearest visible agents and obstacles.
+        noncooperative_a_max: acceleration bound assumed for neighbours flagged
+            non-cooperative (:func:`~safe_marl.safety.barriers.noncooperative_barrier`); must
+            stay below ``braking_fraction * a_max``.
+        neighbour_lag: seconds by which the perceived neighbour states lag (a sensing delay);
+            they are predicted forward at constant velocity by this much.
+        neighbour_margin: extra distance added to ``D`` of agent-agent rows only, to absorb
+            the error of that prediction (README, "Sensing radius and delay").
     """
 
     d_s: float = 0.075
@@ -47,6 +54,9 @@ class BarrierConfig:
     cooperation: str = "split"
     sensing_radius: float = float("inf")
     k_nearest: int | None = None
+    noncooperative_a_max: float = 0.25
+    neighbour_lag: float = 0.0
+    neighbour_margin: float = 0.0
 
     def __post_init__(self) -> None:
         if self.d_s < 0 or self.margin < 0:
@@ -61,6 +71,9 @@ class BarrierConfig:
             raise ValueError(f"cooperation must be 'split' or 'observed', got {self.cooperation!r}")
         if not self.sensing_radius > 0:
             raise ValueError(f"sensing_radius must be > 0, got {self.sensing_radius}")
+        for name in ("noncooperative_a_max", "neighbour_lag", "neighbour_margin"):
+            if not 0 <= getattr(self, name) < float("inf"):
+                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
         if self.k_nearest is not None and self.k_nearest < 1:
             raise ValueError(f"k_nearest must be >= 1 or None, got {self.k_nearest}")
 
@@ -89,11 +102,18 @@ def collision_rows(
     obstacle_radius: Tensor | None = None,
     arena_half_size: float | None = None,
     neighbour_acceleration: Tensor | None = None,
+    noncooperative: Tensor | None = None,
+    neighbour_position: Tensor | None = None,
+    neighbour_velocity: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Every agent's barrier rows on its own acceleration ``a_i``.
 
     Args:
         position, velocity: ``[*B, n, d]`` agents' safety state.
+        neighbour_position, neighbour_velocity: ``[*B, n, d]`` the agents' states as the others
+            perceive them (e.g. delayed); default: ``position``, ``velocity``.
+        noncooperative: ``[*B, n]`` bool, agents that do not run the shield: their neighbours
+            use the non-cooperative barrier against them, and their own rows are masked.
         obstacle_position, obstacle_radius: ``[*B, m, d]``, ``[*B, m]`` static discs, optional.
         arena_half_size: square wall ``[-L, L]^d``, optional.
         neighbour_acceleration: ``[*B, n, d]`` observed accelerations, for
@@ -115,18 +135,31 @@ def collision_rows(
 
     if n > 1:
         others = ~torch.eye(n, dtype=torch.bool, device=position.device)
-        dp = (position.unsqueeze(-2) - position.unsqueeze(-3))[..., others, :]
-        dv = (velocity.unsqueeze(-2) - velocity.unsqueeze(-3))[..., others, :]
-        dp, dv = dp.view(*batch, n, n - 1, d), dv.view(*batch, n, n - 1, d)
-        distance = full.new_tensor(2 * agent_radius + cfg.d_s + cfg.margin)
+
+        def of_others(x: Tensor) -> Tensor:  # [*B, n, n, ...] -> [*B, n, n - 1, ...]
+            return x[..., others, :].view(*batch, n, n - 1, *x.shape[len(batch) + 2:])
+
+        p_nb = position if neighbour_position is None else neighbour_position
+        v_nb = velocity if neighbour_velocity is None else neighbour_velocity
+        p_nb = p_nb + cfg.neighbour_lag * v_nb  # constant-velocity prediction over the lag
+        dp = of_others(position.unsqueeze(-2) - p_nb.unsqueeze(-3))
+        dv = of_others(velocity.unsqueeze(-2) - v_nb.unsqueeze(-3))
+        distance = full.new_tensor(2 * agent_radius + cfg.d_s + cfg.margin + cfg.neighbour_margin)
         row, b, _, ok = pair_barrier(dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier)
         if cfg.cooperation == "split":
             b = b * 0.5  # equal a_max: each agent enforces half (Wang, Ames, Egerstedt 2017)
         else:
             if neighbour_acceleration is None:
                 raise ValueError("cooperation='observed' needs neighbour_acceleration")
-            a_nb = neighbour_acceleration.unsqueeze(-3).expand(*batch, n, n, d)[..., others, :]
-            b = b + (row * a_nb.view(*batch, n, n - 1, d)).sum(-1)
+            a_nb = of_others(neighbour_acceleration.unsqueeze(-3).expand(*batch, n, n, d))
+            b = b + (row * a_nb).sum(-1)
+        if noncooperative is not None and bool(noncooperative.any()):
+            _, b_nc, _, ok_nc = noncooperative_barrier(dp, dv, distance, braking,
+                                                       cfg.noncooperative_a_max, cfg.gamma,
+                                                       cfg.barrier)
+            other_nc = of_others(noncooperative.unsqueeze(-2).expand(*batch, n, n).unsqueeze(-1)
+                                 ).squeeze(-1)
+            b, ok = torch.where(other_nc, b_nc, b), torch.where(other_nc, ok_nc, ok)
         rows.append(row), rhs.append(b), domain.append(ok)
         gaps.append(dp.norm(dim=-1) - 2 * agent_radius)
 
@@ -163,6 +196,8 @@ def collision_rows(
     A = torch.cat(rows, -2) if rows else position.new_zeros(*batch, n, 0, d)
     b = torch.cat(rhs, -1) if rhs else position.new_zeros(*batch, n, 0)
     mask = torch.cat(seen, -1)
+    if noncooperative is not None:
+        mask = mask & ~noncooperative.unsqueeze(-1)  # they do not run the shield
     ok = torch.cat(domain, -1) if domain else torch.ones_like(mask)
     # outside the domain: demand full acceleration along -row (away from the entity)
     unit = A / A.norm(dim=-1, keepdim=True).clamp_min(1e-12)

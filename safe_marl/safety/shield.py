@@ -15,7 +15,7 @@ from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 from torchrl.data import Binary, Composite, Unbounded
-from torchrl.envs import Transform
+from torchrl.envs import CatFrames, Compose, Transform, UnsqueezeTransform
 
 from safe_marl.envs.physics import clip_to_norm
 from safe_marl.safety.constraints import BarrierConfig, collision_rows
@@ -80,11 +80,18 @@ class CBFSafetyFilter(nn.Module):
         obstacle_position: Tensor | None = None,
         obstacle_radius: Tensor | None = None,
         neighbour_acceleration: Tensor | None = None,
+        noncooperative: Tensor | None = None,
+        neighbour_position: Tensor | None = None,
+        neighbour_velocity: Tensor | None = None,
     ) -> tuple[Tensor, ...]:
         """Safe actions ``[*B, n, d]`` and the :data:`DIAGNOSTICS`, each ``[*B, n, 1]``.
 
         The nominal action is first brought within the action bound (radially for ``"norm"``,
         as :class:`~safe_marl.envs.PatrolEnv` does); corrections are measured from there.
+        ``noncooperative`` is ``[*B, n, 1]`` bool. ``neighbour_position``/``_velocity`` are the
+        states the agents perceive of each other, ``[*B, n, d]``, or a frame history
+        ``[*B, n, N, d]`` (``CatFrames``' layout, :func:`delayed_states`) whose oldest frame is
+        used.
         """
         if action.shape != position.shape or velocity.shape != position.shape:
             raise ValueError(f"action, position and velocity must share shape [*B, n, d]; got "
@@ -92,9 +99,12 @@ class CBFSafetyFilter(nn.Module):
                              f"{tuple(velocity.shape)}")
         dtype = action.dtype if action.dtype in (torch.float32, torch.float64) else torch.float32
         position, velocity = position.to(dtype), velocity.to(dtype)
+        perceived = [None if x is None else (x[..., 0, :] if x.dim() > position.dim() else x)
+                     .to(dtype) for x in (neighbour_position, neighbour_velocity)]
         A, b, mask, out_of_domain = collision_rows(
             position, velocity, self.agent_radius, self.action_scale * self.a_max, self.barrier,
             obstacle_position, obstacle_radius, self.arena_half_size, neighbour_acceleration,
+            None if noncooperative is None else noncooperative.squeeze(-1), *perceived,
         )
         if self.drag:
             b = b + self.drag * (A * velocity.unsqueeze(-2)).sum(-1)
@@ -128,10 +138,14 @@ def make_safety_module(
     obstacle_position_key: NestedKey | None = ("obstacles", "position"),
     obstacle_radius_key: NestedKey | None = ("obstacles", "radius"),
     neighbour_acceleration_key: NestedKey | None = None,
+    noncooperative_key: NestedKey | None = None,
+    neighbour_position_key: NestedKey | None = None,
+    neighbour_velocity_key: NestedKey | None = None,
     out_action_key: NestedKey | None = None,
 ) -> TensorDictModule:
     """The filter as a ``TensorDictModule``: reads the keys, writes the safe action to
     ``out_action_key`` (default: in place of the nominal one) and the diagnostics beside it.
+    Optional keys left ``None`` are not read (see :meth:`CBFSafetyFilter.forward`).
 
     Differentiable: put it after an actor to train through the safety layer.
     """
@@ -139,8 +153,11 @@ def make_safety_module(
     if obstacle_position_key is not None:
         in_keys["obstacle_position"] = obstacle_position_key
         in_keys["obstacle_radius"] = obstacle_radius_key
-    if neighbour_acceleration_key is not None:
-        in_keys["neighbour_acceleration"] = neighbour_acceleration_key
+    optional = {"neighbour_acceleration": neighbour_acceleration_key,
+                "noncooperative": noncooperative_key,
+                "neighbour_position": neighbour_position_key,
+                "neighbour_velocity": neighbour_velocity_key}
+    in_keys.update({name: key for name, key in optional.items() if key is not None})
     group = _group(action_key)
     out_keys = [out_action_key or action_key] + [(*group, name) for name in DIAGNOSTICS]
     return TensorDictModule(safety_filter, in_keys=in_keys, out_keys=out_keys)
@@ -160,7 +177,8 @@ class CBFShield(Transform):
         action_key: the action to rewrite.
         state_keys: where the safety state lives, the keyword arguments of
             :func:`make_safety_module` (``position_key``, ``velocity_key``,
-            ``obstacle_position_key``, ``obstacle_radius_key``, ``neighbour_acceleration_key``).
+            ``obstacle_position_key``, ``obstacle_radius_key``, ``neighbour_acceleration_key``,
+            ``noncooperative_key``, ``neighbour_position_key``, ``neighbour_velocity_key``).
     """
 
     def __init__(
@@ -217,3 +235,23 @@ class CBFShield(Transform):
                           if dtype is torch.bool
                           else Unbounded(flag_shape, device=device, dtype=dtype))
         return specs
+
+
+def delayed_states(
+    delay: int,
+    state_keys: Sequence[NestedKey] = (("agents", "position"), ("agents", "velocity")),
+    out_keys: Sequence[NestedKey] = (("agents", "perceived_position"),
+                                     ("agents", "perceived_velocity")),
+) -> Compose:
+    """Transforms that record the last ``delay + 1`` frames of each state entry at
+    ``out_keys`` (``[*B, n, delay + 1, d]``, oldest first, the first frame repeated after a
+    reset): point the shield's ``neighbour_position_key``/``neighbour_velocity_key`` at them
+    and each agent sees the others ``delay`` steps late. TorchRL's ``CatFrames`` keeps the
+    history; the filter reads its oldest frame.
+    """
+    if delay < 0:
+        raise ValueError(f"delay must be >= 0 steps, got {delay}")
+    state_keys, out_keys = list(state_keys), list(out_keys)
+    return Compose(UnsqueezeTransform(-2, in_keys=state_keys, out_keys=out_keys),
+                   CatFrames(N=delay + 1, dim=-2, in_keys=out_keys, out_keys=out_keys,
+                             reset_key="_reset"))
