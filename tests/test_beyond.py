@@ -80,8 +80,8 @@ def test_noncooperative_rows_use_the_robust_barrier_and_mask_the_pursuer():
     v = torch.tensor([[[0.2, 0.0], [-0.3, 0.1], [0.4, -0.2]]])
     cfg = BarrierConfig(noncooperative_a_max=0.3)
     flag = torch.tensor([[False, False, True]])
-    A, b, mask, _ = collision_rows(p, v, 0.05, 1.0, cfg, noncooperative=flag)
-    A0, b0, _, _ = collision_rows(p, v, 0.05, 1.0, cfg)
+    A, b, mask, _, shared = collision_rows(p, v, 0.05, 1.0, cfg, noncooperative=flag)
+    A0, b0, _, _, _ = collision_rows(p, v, 0.05, 1.0, cfg)
     D = torch.tensor(2 * 0.05 + cfg.d_s + cfg.margin)
     _, expected, _, _ = noncooperative_barrier(p[0, 0] - p[0, 2], v[0, 0] - v[0, 2], D,
                                                torch.tensor(0.5), 0.3, cfg.gamma, cfg.barrier)
@@ -89,6 +89,8 @@ def test_noncooperative_rows_use_the_robust_barrier_and_mask_the_pursuer():
     torch.testing.assert_close(b[0, 0, 0], b0[0, 0, 0])  # against agent 1: cooperative split
     assert b[0, 0, 1] < b0[0, 0, 1]  # the robust row is stricter
     assert not mask[0, 2].any() and mask[0, :2, :2].all()
+    # only rows against cooperative neighbours share responsibility (the fallback relaxes them)
+    assert shared[0, 0].tolist() == [True, False] and shared[0, 1].tolist() == [True, False]
 
 
 def test_delayed_states_keep_frames_and_the_shield_reads_the_oldest():

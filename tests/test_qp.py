@@ -537,13 +537,32 @@ def test_gradients_finite_on_mixed_batch() -> None:
         dict(u_hat=torch.zeros(3, 2), A=torch.zeros(3, 1, 2), b=torch.zeros(3, 1),
              a_max=torch.tensor([1.0, 0.0, 1.0])),
         dict(u_hat=torch.zeros(2), A=torch.zeros(1, 2), b=torch.zeros(1), bound="foo"),
+        dict(u_hat=torch.zeros(2), A=torch.zeros(1, 2), b=torch.zeros(1),
+             relax_weight=torch.zeros(1)),
+        dict(u_hat=torch.zeros(2), A=torch.zeros(1, 2), b=torch.zeros(1),
+             relax_weight=torch.ones(2)),
     ],
     ids=["d=4", "d=1", "int", "float16", "A-d", "b-k", "batch", "b-batch", "mask-k",
-         "a_max=0", "a_max<0", "a_max-entry=0", "bound=foo"],
+         "a_max=0", "a_max<0", "a_max-entry=0", "bound=foo", "weight=0", "weight-k"],
 )
 def test_bad_input(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         solve_safety_qp(**kwargs)
+
+
+@pytest.mark.parametrize("bound", ["norm", "box"])
+def test_relax_weight_decides_which_row_gives_way(bound: str) -> None:
+    """u_x <= -1 (weight 1) against u_x >= 1 (weight w): the smallest t with
+    -1 + t >= 1 - w t is t = 2 / (1 + w), so u_x = 1 - w t; w = 1 meets in the middle."""
+    A = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=F64)
+    b = torch.tensor([-1.0, -1.0], dtype=F64)
+    for w in (1.0, 0.1):
+        sol = solve_safety_qp(torch.zeros(2, dtype=F64), A, b, a_max=2.0, bound=bound,
+                              relax_weight=torch.tensor([1.0, w], dtype=F64))
+        t = 2 / (1 + w)
+        assert sol.infeasible
+        assert float(sol.relaxation) == pytest.approx(t, abs=1e-6)
+        assert float(sol.action[0]) == pytest.approx(1 - w * t, abs=1e-6)
 
 
 def test_no_rows() -> None:

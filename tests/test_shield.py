@@ -103,7 +103,7 @@ def test_out_of_domain_commands_full_separation_without_nan():
     # two agents overlapping the required distance: rows demand a_max straight apart
     p = torch.tensor([[[0.0, 0.0], [0.1, 0.0]]])
     v = torch.tensor([[[0.5, 0.0], [-0.5, 0.0]]])
-    A, b, mask, ood = collision_rows(p, v, 0.05, 1.0, BarrierConfig())
+    A, b, mask, ood, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig())
     assert ood.all() and torch.isfinite(A).all() and torch.isfinite(b).all()
     safe = CBFSafetyFilter(0.05, 1.0)(torch.zeros(1, 2, 2), p, v)
     torch.testing.assert_close(safe[0], torch.tensor([[[-1.0, 0.0], [1.0, 0.0]]]), atol=1e-4,
@@ -129,12 +129,12 @@ def test_split_and_observed_cooperation_agree_when_the_neighbour_brakes_its_shar
 def test_sensing_radius_masks_rows_and_k_nearest_keeps_k():
     p = torch.tensor([[[0.0, 0.0], [0.5, 0.0], [-0.9, 0.0]]])
     v = torch.zeros_like(p)
-    _, _, mask, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(sensing_radius=0.5))
+    _, _, mask, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(sensing_radius=0.5))
     # agent 0 sees agent 1 (gap 0.4) but not agent 2 (gap 0.8); no walls given
     assert mask[0, 0].tolist() == [True, False]
     # k nearest: only their rows are kept (gathered), so the row count is k, not n - 1
-    A_all, b_all, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig())
-    A, b, mask, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(k_nearest=1))
+    A_all, b_all, _, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig())
+    A, b, mask, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(k_nearest=1))
     assert A.shape == (1, 3, 1, 2) and mask.all()
     # every agent's nearest is the first of its others: agent 1 for 0, agent 0 for 1 and 2
     torch.testing.assert_close(A[..., 0, :], A_all[..., 0, :])

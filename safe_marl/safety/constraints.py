@@ -43,7 +43,11 @@ class BarrierConfig:
         neighbour_lag: seconds by which the perceived neighbour states lag (a sensing delay);
             they are predicted forward at constant velocity by this much.
         neighbour_margin: extra distance added to ``D`` of agent-agent rows only, to absorb
-            the error of that prediction (README, "Sensing radius and delay").
+            the error of that prediction (README, "Beyond the paper").
+        fallback_weight: when an agent's rows are infeasible, the least-violation fallback
+            relaxes the rows against obstacles, walls and non-cooperative agents by this
+            fraction of the slack it gives the cooperative neighbours' rows (whose other half
+            the neighbour enforces); 1 relaxes all rows alike.
     """
 
     d_s: float = 0.075
@@ -57,6 +61,7 @@ class BarrierConfig:
     noncooperative_a_max: float = 0.25
     neighbour_lag: float = 0.0
     neighbour_margin: float = 0.0
+    fallback_weight: float = 0.1
 
     def __post_init__(self) -> None:
         if self.d_s < 0 or self.margin < 0:
@@ -71,6 +76,8 @@ class BarrierConfig:
             raise ValueError(f"cooperation must be 'split' or 'observed', got {self.cooperation!r}")
         if not self.sensing_radius > 0:
             raise ValueError(f"sensing_radius must be > 0, got {self.sensing_radius}")
+        if not 0 < self.fallback_weight <= 1:
+            raise ValueError(f"fallback_weight must be in (0, 1], got {self.fallback_weight}")
         for name in ("noncooperative_a_max", "neighbour_lag", "neighbour_margin"):
             if not 0 <= getattr(self, name) < float("inf"):
                 raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
@@ -105,7 +112,7 @@ def collision_rows(
     noncooperative: Tensor | None = None,
     neighbour_position: Tensor | None = None,
     neighbour_velocity: Tensor | None = None,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Every agent's barrier rows on its own acceleration ``a_i``.
 
     Args:
@@ -120,18 +127,18 @@ def collision_rows(
             ``cooperation="observed"``.
 
     Returns:
-        ``(A, b, mask, out_of_domain)`` with ``A [*B, n, K, d]``, ``b`` and ``mask``
+        ``(A, b, mask, out_of_domain, shared)`` with ``A [*B, n, K, d]``, ``b`` and ``mask``
         ``[*B, n, K]`` (rows ordered: other agents, obstacles, walls; with ``k_nearest`` the
         ``k`` nearest agents and obstacles, nearest first, then walls) and ``out_of_domain``
         ``[*B, n]``: some seen entity is already closer than the barrier's domain allows; its row
         then demands full acceleration away from it (``row . a <= -a_max`` along the separating
-        direction).
+        direction); ``shared`` ``[*B, n, K]``: the row is against a cooperative neighbour.
     """
     *batch, n, d = position.shape
     cfg = config
     full = torch.tensor(a_max, dtype=position.dtype, device=position.device)
     braking = cfg.braking_fraction * full
-    rows, rhs, seen, domain, gaps = [], [], [], [], []
+    rows, rhs, seen, domain, gaps, shared = [], [], [], [], [], []
 
     if n > 1:
         others = ~torch.eye(n, dtype=torch.bool, device=position.device)
@@ -160,6 +167,9 @@ def collision_rows(
             other_nc = of_others(noncooperative.unsqueeze(-2).expand(*batch, n, n).unsqueeze(-1)
                                  ).squeeze(-1)
             b, ok = torch.where(other_nc, b_nc, b), torch.where(other_nc, ok_nc, ok)
+            shared.append(~other_nc)
+        else:
+            shared.append(torch.ones_like(ok))
         rows.append(row), rhs.append(b), domain.append(ok)
         gaps.append(dp.norm(dim=-1) - 2 * agent_radius)
 
@@ -169,7 +179,7 @@ def collision_rows(
         dv = velocity.unsqueeze(-2).expand_as(dp)
         row, b, _, ok = pair_barrier(dp, dv, agent_radius + radius + cfg.d_s + cfg.margin,
                                      braking, cfg.gamma, cfg.barrier)
-        rows.append(row), rhs.append(b), domain.append(ok)
+        rows.append(row), rhs.append(b), domain.append(ok), shared.append(torch.zeros_like(ok))
         gaps.append(dp.norm(dim=-1) - agent_radius - radius)
 
     entity_gap = torch.cat(gaps, -1) if gaps else position.new_zeros(*batch, n, 0)
@@ -180,7 +190,8 @@ def collision_rows(
         nearest = entity_gap.masked_fill(~entity_seen, float("inf")).topk(
             cfg.k_nearest, dim=-1, largest=False).indices
         rows = [torch.cat(rows, -2).gather(-2, nearest.unsqueeze(-1).expand(*nearest.shape, d))]
-        rhs, domain = ([torch.cat(x, -1).gather(-1, nearest)] for x in (rhs, domain))
+        rhs, domain, shared = ([torch.cat(x, -1).gather(-1, nearest)]
+                               for x in (rhs, domain, shared))
         entity_seen = entity_seen.gather(-1, nearest)
     seen.append(entity_seen)
 
@@ -190,7 +201,7 @@ def collision_rows(
         gap = torch.cat([arena_half_size - position, arena_half_size + position], -1) - agent_radius
         row, b, _, ok = wall_barrier(normal, gap, velocity.unsqueeze(-2), braking,
                                      cfg.d_s + cfg.margin, cfg.gamma, cfg.barrier)
-        rows.append(row), rhs.append(b), domain.append(ok)
+        rows.append(row), rhs.append(b), domain.append(ok), shared.append(torch.zeros_like(ok))
         seen.append(gap <= cfg.sensing_radius)
 
     A = torch.cat(rows, -2) if rows else position.new_zeros(*batch, n, 0, d)
@@ -199,8 +210,9 @@ def collision_rows(
     if noncooperative is not None:
         mask = mask & ~noncooperative.unsqueeze(-1)  # they do not run the shield
     ok = torch.cat(domain, -1) if domain else torch.ones_like(mask)
+    cooperative = torch.cat(shared, -1) if shared else torch.zeros_like(mask)
     # outside the domain: demand full acceleration along -row (away from the entity)
     unit = A / A.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     A = torch.where(ok.unsqueeze(-1), A, unit)
     b = torch.where(ok, b, -full)
-    return A, b, mask, (~ok & mask).any(-1)
+    return A, b, mask, (~ok & mask).any(-1), cooperative

@@ -55,7 +55,8 @@ class QPSolution(NamedTuple):
     infeasible: Tensor  #: ``[*B]`` bool, the fallback relaxation was used
     active_rows: Tensor  #: ``[*B]`` long, linear rows active at the solution
     norm_active: Tensor  #: ``[*B]`` bool, the bound ``||u|| <= a_max`` is active
-    relaxation: Tensor  #: ``[*B]`` the slack ``t`` added to every normalised row (0 if feasible)
+    #: ``[*B]`` the slack ``t``: normalised row ``i`` was relaxed by ``t w_i`` (0 if feasible)
+    relaxation: Tensor
 
 
 # Internally vectors are *component-first*, ``[d, ...]``, and row sets ``[slot, d, ...]``: every
@@ -340,11 +341,13 @@ def _least_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, unit: fl
                      sections: int = _SECTIONS) -> Tensor:
     """Smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is feasible.
 
-    ``lin`` ``[k, 1]`` is 1 on the linear rows, 0 on the box rows: the bound is never relaxed.
+    ``lin`` ``[k, n]`` holds each row's relaxation weight (> 0 on the linear rows, 0 on the box
+    rows: the bound is never relaxed).
     Feasibility is monotone in ``t``, so the bracket is cut into ``sections`` per round, all
     tested in one batched :func:`_project` call: ``log2(sections)`` bits a round, 42 in all.
     """
-    hi = (-b).amax(0).clamp_min(0) * (1 + 1e-6) + 1e-12  # u = 0 is feasible at t = hi
+    # u = 0 is feasible at t = hi (box rows have b = a_max > 0)
+    hi = ((-b).clamp_min(0) / torch.where(lin > 0, lin, 1)).amax(0) * (1 + 1e-6) + 1e-12
     lo = torch.zeros_like(hi)
     n = hi.shape[-1]
     zero = A.new_zeros(A.shape[0], sections - 1, n)
@@ -372,6 +375,7 @@ def solve_safety_qp(
     bound: str = "norm",
     chunk_size: int = 1 << 20,
     compile: bool = False,
+    relax_weight: Tensor | None = None,
 ) -> QPSolution:
     """Solve eq. 9 exactly for every instance of a batch.
 
@@ -389,6 +393,9 @@ def solve_safety_qp(
         compile: run the search through ``torch.compile`` (inductor fuses its elementwise
             operations into a few loops: several times faster on large batches, one compile of
             ~10-30 s per row count and dimension; needs a C++ compiler on CPU).
+        relax_weight: ``[*B, k]`` positive weights of the least-violation fallback (default 1):
+            an infeasible instance relaxes normalised row ``i`` by ``t w_i`` with the smallest
+            feasible ``t``, so rows with small weights give way last.
 
     Returns:
         :class:`QPSolution`; ``action`` is differentiable w.r.t. ``u_hat``, ``A``, ``b``, ``a_max``.
@@ -406,6 +413,10 @@ def solve_safety_qp(
                          f"{row_mask.dtype} {tuple(row_mask.shape)}")
     if bound not in ("norm", "box"):
         raise ValueError(f"bound must be 'norm' or 'box', got {bound!r}")
+    if relax_weight is not None and (relax_weight.shape != b.shape or not bool(
+            (relax_weight > 0).all())):
+        raise ValueError(f"relax_weight must be positive and shaped like b {tuple(b.shape)}, got "
+                         f"{tuple(relax_weight.shape)}")
     radius = torch.as_tensor(a_max, dtype=u_hat.dtype, device=u_hat.device).expand(batch)
     if (radius <= 0).any():
         raise ValueError("a_max must be > 0")
@@ -436,7 +447,9 @@ def solve_safety_qp(
     on_sphere = torch.zeros(N, dtype=torch.bool, device=A.device)
     found = torch.ones(N, dtype=torch.bool, device=A.device)
     relax = torch.zeros_like(r_c)
-    lin = (torch.arange(k, device=A.device) < k_lin).to(A.dtype).unsqueeze(-1)  # 0 on box rows
+    weight = (b.new_ones(N, k_lin) if relax_weight is None
+              else relax_weight.detach().to(b.dtype).reshape(N, k_lin))
+    lin = torch.cat([weight, weight.new_zeros(N, k - k_lin)], -1).T  # [k, N], 0 on box rows
 
     def search(idx: Tensor, dtype: torch.dtype, tol_unit: float, b_idx: Tensor | None = None
                ) -> tuple[Tensor, Tensor, Tensor]:
@@ -470,15 +483,15 @@ def solve_safety_qp(
         fine = unit * 1e-3
         if len(bad):
             for chunk in bad.split(max(1, step // _SECTIONS)):  # sections multiply the memory
-                relax[chunk] = _least_violation(A0[..., chunk], b0[..., chunk], r0[chunk], lin,
-                                                fine)
+                relax[chunk] = _least_violation(A0[..., chunk], b0[..., chunk], r0[chunk],
+                                                lin[:, chunk], fine)
             sets[:, bad], on_sphere[bad], _ = search(bad, torch.float64, fine,
-                                                     b0[..., bad] + relax[bad] * lin)
+                                                     b0[..., bad] + relax[bad] * lin[:, bad])
         fix = (redo | ~found).nonzero().squeeze(-1)
     if len(fix):
         u = u.index_copy(1, fix, _closed_form(
-            u_c[:, fix], A_c[..., fix], b_c[:, fix] + relax[fix] * lin, r_c[fix], sets[:, fix],
-            on_sphere[fix]))
+            u_c[:, fix], A_c[..., fix], b_c[:, fix] + relax[fix] * lin[:, fix], r_c[fix],
+            sets[:, fix], on_sphere[fix]))
     return QPSolution(
         action=u.T.reshape(*batch, d).to(out_dtype),
         infeasible=(~found).reshape(batch),

@@ -101,7 +101,7 @@ class CBFSafetyFilter(nn.Module):
         position, velocity = position.to(dtype), velocity.to(dtype)
         perceived = [None if x is None else (x[..., 0, :] if x.dim() > position.dim() else x)
                      .to(dtype) for x in (neighbour_position, neighbour_velocity)]
-        A, b, mask, out_of_domain = collision_rows(
+        A, b, mask, out_of_domain, shared = collision_rows(
             position, velocity, self.agent_radius, self.action_scale * self.a_max, self.barrier,
             obstacle_position, obstacle_radius, self.arena_half_size, neighbour_acceleration,
             None if noncooperative is None else noncooperative.squeeze(-1), *perceived,
@@ -112,8 +112,9 @@ class CBFSafetyFilter(nn.Module):
         nominal = action.to(dtype)
         nominal = (clip_to_norm(nominal, self.a_max) if self.bound == "norm"
                    else nominal.clamp(-self.a_max, self.a_max))
+        relax_weight = torch.where(shared, 1.0, self.barrier.fallback_weight).to(dtype)
         sol = solve_safety_qp(nominal, self.action_scale * A, b, mask, self.a_max, self.bound,
-                              compile=self.compile)
+                              compile=self.compile, relax_weight=relax_weight)
         correction = (sol.action - nominal).norm(dim=-1, keepdim=True)
         intervened = correction > 1e-6 * (1 + nominal.norm(dim=-1, keepdim=True))
         return (
