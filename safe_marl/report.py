@@ -142,7 +142,8 @@ def trajectory_figure(run: Run, path: Path, window: slice | None = None, title: 
     ax = fig.subplots()
     _draw_arena(ax, run.config, obstacles, radii)
     for i in range(p.shape[1]):
-        ax.plot(p[:, i, 0], p[:, i, 1], "-o", ms=2, label=f"Patrolman {'I' * (i + 1)}")
+        name = f"Patrolman {'I' * (i + 1)}" if p.shape[1] == 2 else f"agent {i}"
+        ax.plot(p[:, i, 0], p[:, i, 1], "-o", ms=2, label=name)
     if window is not None:
         lo, hi = p.reshape(-1, 2).min(0) - 0.2, p.reshape(-1, 2).max(0) + 0.2
         ax.set_xlim(lo[0], hi[0]), ax.set_ylim(lo[1], hi[1])
@@ -166,7 +167,7 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
         ax.plot(x, c["smooth"], label=label, color=ax.lines[-1].get_color())
         ax.fill_between(x, c["smooth"] - c["std"], c["smooth"] + c["std"], alpha=0.2,
                         color=ax.lines[-1].get_color())
-    ax.set_xlabel("episode"), ax.set_ylabel("total reward of both agents"), ax.legend()
+    ax.set_xlabel("episode"), ax.set_ylabel("total reward of all agents"), ax.legend()
     fig.savefig(out / "fig4_reward.png", dpi=80)
 
     shielded = [r for r in runs if r.label == "MADDPG-CBF"] or runs
