@@ -81,3 +81,17 @@ def test_invalid_config_fails_fast(tmp_path, override, message):
     assert out.returncode != 0
     assert message in out.stderr
     assert not (tmp_path / "episodes.csv").exists()
+
+
+def test_episode_stats_report_the_paper_reward_and_the_shaped_one_apart():
+    from safe_marl.envs import PatrolEnv
+    from safe_marl.metrics import episode_stats
+
+    env = PatrolEnv(num_envs=4, seed=0, reward_progress=300.0, max_steps=20)
+    td = env.rollout(20, break_when_any_done=False)
+    stats = episode_stats(td, [1])
+    agents = td["next", "agents"]
+    torch.testing.assert_close(stats["total_reward"], agents["task_reward"].sum((1, 2, 3)))
+    torch.testing.assert_close(stats["training_reward"], agents["reward"].sum((1, 2, 3)))
+    torch.testing.assert_close(stats["reward_agent1"], agents["task_reward"][:, :, 1, 0].sum(1))
+    assert (stats["total_reward"] != stats["training_reward"]).all()
