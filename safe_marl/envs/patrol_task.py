@@ -105,15 +105,14 @@ def local_observation(
     """
     n = position.shape[-2]
     batch = position.shape[:-2]
-    others = ~torch.eye(n, dtype=torch.bool, device=position.device)
-
-    def to_others(x: Tensor) -> Tensor:  # [*B, n, n, c] -> [*B, n, n - 1, c], self removed
-        return x[..., others, :].view(*batch, n, n - 1, x.shape[-1])
-
-    rel_p = to_others(position.unsqueeze(-3) - position.unsqueeze(-2))
-    rel_v = to_others(velocity.unsqueeze(-3) - velocity.unsqueeze(-2))
-    seen_agents = to_others((gap_agents <= sensing_radius).unsqueeze(-1)).to(position.dtype)
-    agent_part = torch.cat([rel_p * seen_agents, rel_v * seen_agents, seen_agents], -1)
+    # the others of agent i in index order, self skipped: slot s holds s if s < i else s + 1
+    slot = torch.arange(n - 1, device=position.device)
+    others = slot + (slot >= torch.arange(n, device=position.device).unsqueeze(-1))
+    state = torch.cat([position, velocity], -1)
+    rel = state[..., others, :] - state.unsqueeze(-2)  # [*B, n, n - 1, 2d]: rel. p and v
+    seen_agents = (gap_agents.gather(-1, others.expand(*batch, n, n - 1)) <= sensing_radius
+                   ).unsqueeze(-1).to(position.dtype)
+    agent_part = torch.cat([rel * seen_agents, seen_agents], -1)
 
     obs_rel = obstacle_position.unsqueeze(-3) - position.unsqueeze(-2)
     obs_r = obstacle_radius.unsqueeze(-2).expand(obs_rel.shape[:-1]).unsqueeze(-1)
