@@ -133,6 +133,10 @@ def markdown(rows: list[dict]) -> str:
     def fmt(x: float) -> str:
         return "inf" if math.isinf(x) else f"{x:g}"
 
+    def by_kind(r: dict) -> str:
+        return (f"{r['agent_agent_steps']:,} / {r['agent_obstacle_steps']:,} / "
+                f"{r['agent_wall_steps']:,}")
+
     lines = ["# Beyond the paper: pursuers, sensing radius, sensing delay", "",
              "Produced by `python -m safe_marl.beyond`; counts are agent-steps of the "
              "cooperative agents whose gap to the named kind is <= d_s = 0.075.", ""]
@@ -147,8 +151,7 @@ def markdown(rows: list[dict]) -> str:
                        [[r["arena"], f"{r['pursuer_a_max']:g} ({r['assumed_a_max']:g})",
                          "yes" if r["within_condition"] else "no", r["policy"], r["treatment"],
                          f"{r['agent_steps']:,}", f"**{r['agent_noncooperative_steps']:,}**",
-                         f"{r['agent_agent_steps']:,} / {r['agent_obstacle_steps']:,} / "
-                         f"{r['agent_wall_steps']:,}", f"{r['min_gap_noncooperative']:.4f}",
+                         by_kind(r), f"{r['min_gap_noncooperative']:.4f}",
                          f"{r['infeasible_steps']:,}"] for r in adv])
     rad = [r for r in rows if r["part"] == "radius"]
     if rad:
@@ -160,9 +163,8 @@ def markdown(rows: list[dict]) -> str:
         lines += table(["sensing radius", "agent-steps", "violating", "agents / obstacles / "
                         "walls", "min gap", "infeasible QPs"],
                        [[fmt(r["radius"]), f"{r['agent_steps']:,}",
-                         f"**{r['violating_agent_steps']:,}**",
-                         f"{r['agent_agent_steps']:,} / {r['agent_obstacle_steps']:,} / "
-                         f"{r['agent_wall_steps']:,}", f"{r['min_gap']:.4f}",
+                         f"**{r['violating_agent_steps']:,}**", by_kind(r),
+                         f"{r['min_gap']:.4f}",
                          f"{r['infeasible_steps']:,}"] for r in rad])
     dl = [r for r in rows if r["part"] == "delay"]
     if dl:

@@ -20,6 +20,7 @@ from tensordict import TensorDictBase
 from safe_marl.builders import make_env
 from safe_marl.config import ShieldConfig
 from safe_marl.envs import PatrolConfig
+from safe_marl.envs.patrol_task import random_acceleration
 from safe_marl.envs.physics import agent_agent_gaps, agent_obstacle_gaps, clip_to_norm, wall_gaps
 from safe_marl.safety import BarrierConfig
 
@@ -41,10 +42,8 @@ def nearest_entity_policy(td: TensorDictBase, a_max: float) -> torch.Tensor:
 
 def random_policy(td: TensorDictBase, a_max: float, generator: torch.Generator) -> torch.Tensor:
     """Uniform in the ball ``||a|| <= a_max``."""
-    shape = td["agents", "position"].shape
-    a = torch.randn(shape, generator=generator)
-    radius = torch.rand(*shape[:-1], 1, generator=generator) ** (1 / shape[-1])
-    return a_max * radius * a / a.norm(dim=-1, keepdim=True)
+    p = td["agents", "position"]
+    return random_acceleration(generator, p.shape, a_max, p.dtype, p.device)
 
 
 def measure(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, agent_steps: int,
