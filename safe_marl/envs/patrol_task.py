@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from safe_marl.envs.physics import other_agents
+
 
 def patrol_reward(
     entity_gaps: Tensor,
@@ -105,9 +107,7 @@ def local_observation(
     """
     n = position.shape[-2]
     batch = position.shape[:-2]
-    # the others of agent i in index order, self skipped: slot s holds s if s < i else s + 1
-    slot = torch.arange(n - 1, device=position.device)
-    others = slot + (slot >= torch.arange(n, device=position.device).unsqueeze(-1))
+    others = other_agents(n, position.device)
     state = torch.cat([position, velocity], -1)
     rel = state[..., others, :] - state.unsqueeze(-2)  # [*B, n, n - 1, 2d]: rel. p and v
     seen_agents = (gap_agents.gather(-1, others.expand(*batch, n, n - 1)) <= sensing_radius

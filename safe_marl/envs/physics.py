@@ -43,6 +43,13 @@ def wall_contact(
     return clamped, torch.where(outward, torch.zeros_like(velocity), velocity)
 
 
+def other_agents(n: int, device: torch.device | str = "cpu") -> Tensor:
+    """``[n, n - 1]`` long: row ``i`` lists the agents other than ``i`` in index order (slot
+    ``s`` holds ``s`` if ``s < i`` else ``s + 1``), to gather per-neighbour quantities."""
+    slot = torch.arange(n - 1, device=device)
+    return slot + (slot >= torch.arange(n, device=device).unsqueeze(-1))
+
+
 def agent_agent_gaps(position: Tensor, radius: float) -> Tensor:
     """Surface gaps between all agent pairs, ``[*B, n, n]``, with ``+inf`` on the diagonal."""
     gaps = torch.cdist(position, position) - 2 * radius

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from safe_marl.envs.physics import other_agents
 from safe_marl.safety.barriers import noncooperative_barrier, pair_barrier, wall_barrier
 
 
@@ -141,16 +142,12 @@ def collision_rows(
     rows, rhs, seen, domain, gaps, shared = [], [], [], [], [], []
 
     if n > 1:
-        others = ~torch.eye(n, dtype=torch.bool, device=position.device)
-
-        def of_others(x: Tensor) -> Tensor:  # [*B, n, n, ...] -> [*B, n, n - 1, ...]
-            return x[..., others, :].view(*batch, n, n - 1, *x.shape[len(batch) + 2:])
-
+        others = other_agents(n, position.device)  # [n, n - 1]: row i, its neighbours
         p_nb = position if neighbour_position is None else neighbour_position
         v_nb = velocity if neighbour_velocity is None else neighbour_velocity
         p_nb = p_nb + cfg.neighbour_lag * v_nb  # constant-velocity prediction over the lag
-        dp = of_others(position.unsqueeze(-2) - p_nb.unsqueeze(-3))
-        dv = of_others(velocity.unsqueeze(-2) - v_nb.unsqueeze(-3))
+        dp = position.unsqueeze(-2) - p_nb[..., others, :]  # [*B, n, n - 1, d]
+        dv = velocity.unsqueeze(-2) - v_nb[..., others, :]
         distance = full.new_tensor(2 * agent_radius + cfg.d_s + cfg.margin + cfg.neighbour_margin)
         row, b, _, ok = pair_barrier(dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier)
         if cfg.cooperation == "split":
@@ -158,14 +155,12 @@ def collision_rows(
         else:
             if neighbour_acceleration is None:
                 raise ValueError("cooperation='observed' needs neighbour_acceleration")
-            a_nb = of_others(neighbour_acceleration.unsqueeze(-3).expand(*batch, n, n, d))
-            b = b + (row * a_nb).sum(-1)
+            b = b + (row * neighbour_acceleration[..., others, :]).sum(-1)
         if noncooperative is not None and bool(noncooperative.any()):
             _, b_nc, _, ok_nc = noncooperative_barrier(dp, dv, distance, braking,
                                                        cfg.noncooperative_a_max, cfg.gamma,
                                                        cfg.barrier)
-            other_nc = of_others(noncooperative.unsqueeze(-2).expand(*batch, n, n).unsqueeze(-1)
-                                 ).squeeze(-1)
+            other_nc = noncooperative[..., others]
             b, ok = torch.where(other_nc, b_nc, b), torch.where(other_nc, ok_nc, ok)
             shared.append(~other_nc)
         else:
