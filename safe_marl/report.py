@@ -196,14 +196,16 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
     for name, key, fmt in rows:
         lines.append(f"| {name} | " + " | ".join(fmt.format(t[key]) for t in table.values())
                      + " |")
-    lines += ["", "| algorithm | check-ins per episode (all / last 10%) | reward stabilises at "
-              "episode | final reward level |", "|---|---|---|---|"]
+    lines += ["", "| algorithm | check-ins per episode: first 10% → last 10% (all) | reward "
+              "stabilises at episode | final reward level |", "|---|---|---|---|"]
     for label, c in curves.items():
-        checkins = np.concatenate([r.columns["checkins"] for r in runs if r.label == label])
-        last = np.concatenate([r.columns["checkins"][-len(r.columns["checkins"]) // 10:]
-                               for r in runs if r.label == label])
+        checkins = [r.columns["checkins"] for r in runs if r.label == label]
+        tenth = [max(1, len(x) // 10) for x in checkins]
+        first = np.concatenate([x[:t] for x, t in zip(checkins, tenth, strict=True)])
+        last = np.concatenate([x[-t:] for x, t in zip(checkins, tenth, strict=True)])
         level = c["smooth"][-max(1, len(c["smooth"]) // 10):].mean()
-        lines.append(f"| {label} | {checkins.mean():.3f} / {last.mean():.3f} | "
+        lines.append(f"| {label} | {first.mean():.3f} → {last.mean():.3f} "
+                     f"({np.concatenate(checkins).mean():.3f}) | "
                      f"{stabilisation_episode(c['smooth'])} | {level:,.0f} |")
     lines += ["", "![Fig. 4](fig4_reward.png) ![Fig. 5](fig5_trajectories.png)",
               "![Fig. 6](fig6_segment_agents.png) ![Fig. 7](fig7_segment_obstacle.png)", ""]

@@ -79,7 +79,8 @@ def test_report_writes_markdown_and_figures(multirun):
     text = write_report(multirun, window=2).read_text()
     assert "| Number of collision episodes | 4 | 0 |" in text
     assert "| Collision ratio | 50.000% | 0.000% |" in text
-    assert "| MADDPG | 0.750 / 1.500 |" in text  # check-ins: all 6/8, last 10% = last episode
+    # check-ins: first 10% = first episode (0, 0), last 10% = last episode (1, 2), all 6 / 8
+    assert "| MADDPG | 0.000 → 1.500 (0.750) |" in text
     for name in ("fig4_reward", "fig5_trajectories", "fig6_segment_agents",
                  "fig7_segment_obstacle"):
         assert (multirun / f"{name}.png").stat().st_size > 1000
