@@ -576,16 +576,25 @@ def test_no_rows() -> None:
         torch.testing.assert_close(box, torch.full_like(u, 2.0))
 
 
-def test_compiled_search_matches_eager() -> None:
-    """``compile=True`` runs the same search through ``torch.compile``: same active sets and
-    flags, actions equal to float32 round-off (d = 2, 16 rows; the float64 repair and fallback
-    paths are shared, not compiled)."""
-    u, A, b, a_max = (torch.as_tensor(x, dtype=F32)
-                      for x in make_instances("many", "norm", 2, 2_000, seed=7))
-    eager = solve_safety_qp(u, A, b, a_max=a_max)
-    compiled = solve_safety_qp(u, A, b, a_max=a_max, compile=True)
+def test_compiled_solver_matches_eager() -> None:
+    """``compile=True`` runs the same search, closed form and certificate through
+    ``torch.compile``: same active sets and flags, actions equal to float32 round-off, gradients
+    equal (d = 2, 16 rows; the float64 re-search and the fallback stay eager)."""
+    inst = [torch.as_tensor(x, dtype=F32) for x in make_instances("many", "norm", 2, 2_000, seed=7)]
+    solutions, grads = [], []
+    for compile in (False, True):
+        u, A, b = (x.clone().requires_grad_() for x in inst[:3])
+        sol = solve_safety_qp(u, A, b, a_max=inst[3], compile=compile)
+        weights = torch.linspace(-1, 1, sol.action.numel()).view_as(sol.action)
+        (sol.action * weights).sum().backward()
+        solutions.append(sol)
+        grads.append([u.grad, A.grad, b.grad])
+    eager, compiled = solutions
     assert torch.equal(eager.infeasible, compiled.infeasible)
     assert torch.equal(eager.active_rows, compiled.active_rows)
     assert torch.equal(eager.norm_active, compiled.norm_active)
     assert (eager.active_rows > 0).float().mean() > 0.5  # the search had work to do
     torch.testing.assert_close(compiled.action, eager.action, rtol=0, atol=1e-5)
+    for g_eager, g_compiled in zip(*grads, strict=True):
+        assert g_eager.abs().sum() > 0
+        torch.testing.assert_close(g_compiled, g_eager, rtol=0, atol=1e-5)

@@ -61,6 +61,16 @@ def test_differentiable_shield_with_observed_cooperation(tmp_path):
     assert all(float(r["collision"]) == 0 for r in episodes(tmp_path))
 
 
+def test_swarm_of_16_agents_is_shielded(tmp_path):
+    out = run(tmp_path, "+experiment=swarm_cbf", "env.n_agents=16", *TINY)
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = episodes(tmp_path)
+    assert sorted(k for k in rows[0] if k.startswith("reward_agent")) == sorted(
+        f"reward_agent{i}" for i in range(16))
+    assert all(float(r["collision"]) == 0 for r in rows)
+    assert all(float(r["shield_interventions"]) > 0 for r in rows)
+
+
 def test_same_seed_same_metrics(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for d in (a, b):

@@ -279,20 +279,23 @@ def _active_set(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor
     return rows, torch.where(none, outside, sub_sphere)
 
 
-def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
-            compile: bool = False) -> tuple[Tensor, Tensor, Tensor]:
-    """Active rows ``[d, N]``, ball flags and feasibility ``[N]`` (:func:`_project` arguments)."""
-    _, last, feasible = (_compiled_project() if compile else _project)(u_hat, A, b, radius, tol)
+def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol_unit: float
+            ) -> tuple[Tensor, Tensor, Tensor]:
+    """Active rows ``[d, N]``, ball flags and feasibility ``[N]`` (:func:`_project` arguments,
+    the tolerance from its unit)."""
+    tol = _tolerance(u_hat, radius, tol_unit)
+    _, last, feasible = _project(u_hat, A, b, radius, tol)
     rows, on_sphere = _active_set(u_hat, A, b, radius, tol, last)
     return rows, on_sphere, feasible
 
 
 @functools.cache
-def _compiled_project() -> Callable[..., tuple[Tensor, Tensor, Tensor]]:
+def _compiled(fn: Callable[..., object]) -> Callable[..., object]:
+    """``fn`` through ``torch.compile`` (``solve_safety_qp(compile=True)``)."""
     # one graph per row count, dimension and dtype (the batch size becomes dynamic on its first
     # change): more than dynamo's default of 8, past which it would silently run eagerly
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-    return torch.compile(_project)
+    return torch.compile(fn)
 
 
 def _slot_rows(A: Tensor, b: Tensor, sets: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -451,12 +454,13 @@ def solve_safety_qp(
               else relax_weight.detach().to(b.dtype).reshape(N, k_lin))
     lin = torch.cat([weight, weight.new_zeros(N, k - k_lin)], -1).T  # [k, N], 0 on box rows
 
-    def search(idx: Tensor, dtype: torch.dtype, tol_unit: float, b_idx: Tensor | None = None
+    def search(idx: Tensor, dtype: torch.dtype, tol_unit: float, b: Tensor | None = None
                ) -> tuple[Tensor, Tensor, Tensor]:
-        """Search instances ``idx`` in ``dtype``, with right sides ``b_idx`` if given."""
-        b_idx = b0[..., idx] if b_idx is None else b_idx
-        x = [t.to(dtype).contiguous() for t in (u0[..., idx], A0[..., idx], b_idx, r0[idx])]
-        return _search(*x, _tolerance(x[0], x[-1], tol_unit), compile and dtype == out_dtype)
+        """Search instances ``idx`` in ``dtype``, with right sides ``b`` if given."""
+        # gathered outside: inside a compiled search the gather repeats in every fused loop
+        x = [t[..., idx].to(dtype).contiguous() for t in (u0, A0, b0 if b is None else b, r0)]
+        run = _compiled(_search) if compile and dtype == out_dtype else _search
+        return run(*x, tol_unit)
 
     with torch.no_grad():
         u0, A0, b0, r0 = (x.detach() for x in (u_c, A_c, b_c, r_c))
@@ -468,13 +472,15 @@ def solve_safety_qp(
         for chunk in todo.nonzero().squeeze(-1).split(step):
             sets[:, chunk], on_sphere[chunk], found[chunk] = search(chunk, out_dtype, nominal_tol)
     # copies: autograd keeps the indices, which the repair below updates in place
-    u = _closed_form(u_c, A_c, b_c, r_c, sets.clone(), on_sphere.clone())
+    closed_form = _compiled(_closed_form) if compile else _closed_form
+    u = closed_form(u_c, A_c, b_c, r_c, sets.clone(), on_sphere.clone())
     with torch.no_grad():
         redo = torch.zeros_like(todo)
         if out_dtype != torch.float64:
             # a float32 search can pick a wrong active set among near-parallel rows: certify its
             # float64 closed form (KKT) and search the rest again in float64
-            redo = todo & ~(found & _kkt_holds(u0, u.detach(), A0, b0, r0, sets, on_sphere, unit))
+            kkt_holds = _compiled(_kkt_holds) if compile else _kkt_holds
+            redo = todo & ~(found & kkt_holds(u0, u.detach(), A0, b0, r0, sets, on_sphere, unit))
             idx = redo.nonzero().squeeze(-1)
             if len(idx):
                 sets[:, idx], on_sphere[idx], found[idx] = search(idx, torch.float64, unit)
@@ -485,11 +491,10 @@ def solve_safety_qp(
             for chunk in bad.split(max(1, step // _SECTIONS)):  # sections multiply the memory
                 relax[chunk] = _least_violation(A0[..., chunk], b0[..., chunk], r0[chunk],
                                                 lin[:, chunk], fine)
-            sets[:, bad], on_sphere[bad], _ = search(bad, torch.float64, fine,
-                                                     b0[..., bad] + relax[bad] * lin[:, bad])
+            sets[:, bad], on_sphere[bad], _ = search(bad, torch.float64, fine, b0 + relax * lin)
         fix = (redo | ~found).nonzero().squeeze(-1)
     if len(fix):
-        u = u.index_copy(1, fix, _closed_form(
+        u = u.index_copy(1, fix, closed_form(
             u_c[:, fix], A_c[..., fix], b_c[:, fix] + relax[fix] * lin[:, fix], r_c[fix],
             sets[:, fix], on_sphere[fix]))
     return QPSolution(
