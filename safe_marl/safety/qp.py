@@ -494,7 +494,7 @@ def solve_safety_qp(
             sets[:, bad], on_sphere[bad], _ = search(bad, torch.float64, fine, b0 + relax * lin)
         fix = (redo | ~found).nonzero().squeeze(-1)
     if len(fix):
-        u = u.index_copy(1, fix, closed_form(
+        u = u.index_copy(1, fix, _closed_form(
             u_c[:, fix], A_c[..., fix], b_c[:, fix] + relax[fix] * lin[:, fix], r_c[fix],
             sets[:, fix], on_sphere[fix]))
     return QPSolution(
