@@ -393,9 +393,10 @@ def solve_safety_qp(
         bound: ``"norm"`` for ``||u||_2 <= a_max`` (the paper) or ``"box"`` for
             ``|u_i| <= a_max``.
         chunk_size: bounds the search's memory (instances times ``k^(d-1)``), not results.
-        compile: run the search through ``torch.compile`` (inductor fuses its elementwise
-            operations into a few loops: several times faster on large batches, one compile of
-            ~10-30 s per row count and dimension; needs a C++ compiler on CPU).
+        compile: run the search, the closed form and its float32 certificate through
+            ``torch.compile`` (inductor fuses their elementwise operations into a few loops,
+            which also removes most per-operation dispatch: faster at every batch size; one
+            compile of ~10-30 s per row count, dimension and dtype; needs a C++ compiler on CPU).
         relax_weight: ``[*B, k]`` positive weights of the least-violation fallback (default 1):
             an infeasible instance relaxes normalised row ``i`` by ``t w_i`` with the smallest
             feasible ``t``, so rows with small weights give way last.
@@ -493,7 +494,7 @@ def solve_safety_qp(
                                                 lin[:, chunk], fine)
             sets[:, bad], on_sphere[bad], _ = search(bad, torch.float64, fine, b0 + relax * lin)
         fix = (redo | ~found).nonzero().squeeze(-1)
-    if len(fix):
+    if len(fix):  # few instances, a count new at every call: eager, not one more compile
         u = u.index_copy(1, fix, _closed_form(
             u_c[:, fix], A_c[..., fix], b_c[:, fix] + relax[fix] * lin[:, fix], r_c[fix],
             sets[:, fix], on_sphere[fix]))

@@ -47,7 +47,7 @@ class CBFSafetyFilter(nn.Module):
         arena_half_size: square wall ``[-L, L]^d`` or ``None`` for no walls.
         action_scale, drag: the dynamics above.
         bound: ``"norm"`` (the paper) or ``"box"``.
-        compile: run the QP search through ``torch.compile`` (see :func:`solve_safety_qp`).
+        compile: run the QP through ``torch.compile`` (see :func:`solve_safety_qp`).
     """
 
     def __init__(
