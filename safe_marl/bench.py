@@ -362,12 +362,14 @@ TABLES = {
 
 def markdown(result: dict) -> str:
     """Every part of a result as Markdown tables."""
-    out = [f"Hardware: {result['hardware']}"]
+    out = [f"Hardware of the last run: {result['hardware']}"]
     for part, (title, columns) in TABLES.items():
         if part in result:
             rows = result[part]
             columns = columns or list(dict.fromkeys(k for r in rows for k in r))
-            out.append(f"{title}\n\n{_table(rows, columns, markdown=True)}")
+            measured_on = result.get("part_hardware", {}).get(part, result["hardware"])
+            out.append(f"{title}\n\nMeasured on: {measured_on}\n\n"
+                       f"{_table(rows, columns, markdown=True)}")
     return "\n\n".join(out) + "\n"
 
 
@@ -411,6 +413,8 @@ def main(argv: list[str] | None = None) -> dict:
     for part in parts:
         if part in args.parts:
             result[part] = runs[part]()
+            # --merge keeps parts measured elsewhere: each part names its own machine
+            result.setdefault("part_hardware", {})[part] = result["hardware"]
             title, columns = TABLES[part]
             columns = columns or list(dict.fromkeys(k for r in result[part] for k in r))
             print(f"\n{title}\n{_table(result[part], columns)}", flush=True)

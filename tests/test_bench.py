@@ -26,6 +26,7 @@ def test_json_is_the_printed_result(quick) -> None:
     result, written = quick
     assert written["quick"] is True and "torch" in written["hardware"]
     assert set(written) >= {"shield", "env", "scaling", "training"}
+    assert written["part_hardware"] == dict.fromkeys(bench.TABLES, written["hardware"])
     assert written["shield"] == json.loads(json.dumps(result["shield"], default=str))
 
 
