@@ -63,17 +63,23 @@ def load_runs(folder: Path) -> list[Run]:
 
 def table_one(runs: list[Run]) -> dict[str, dict[str, float]]:
     """Table I per algorithm over all its seeds: collision episodes, episodes, ratio, and the
-    summed violation steps by kind, shield interventions and infeasible steps."""
+    summed violation steps by kind, shield interventions and infeasible steps.
+
+    ``collision`` counts an episode with any gap ``<= d_s``, walls included; ``entity_collision``
+    only agent-agent and agent-obstacle violations, the paper's definition of ``d_s``."""
     table: dict[str, dict[str, float]] = {}
     for run in runs:
-        row = table.setdefault(run.label, {"episodes": 0, "seeds": 0,
+        row = table.setdefault(run.label, {"episodes": 0, "seeds": 0, "entity_collision": 0.0,
                                            **{k: 0.0 for k in COUNTED}})
         row["episodes"] += len(run.columns["episode"])
         row["seeds"] += 1
         for key in COUNTED:
             row[key] += float(run.columns.get(key, np.zeros(1)).sum())
+        entity_steps = run.columns["violations_agent"] + run.columns["violations_obstacle"]
+        row["entity_collision"] += float((entity_steps > 0).sum())
     for row in table.values():
         row["collision_ratio"] = row["collision"] / row["episodes"]
+        row["entity_collision_ratio"] = row["entity_collision"] / row["episodes"]
     return table
 
 
@@ -185,9 +191,12 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
     lines = ["# Table I and Figs. 4-7", "",
              "Runs: " + "; ".join(f"{k}: seeds {v}" for k, v in seeds.items()) + ".", "",
              "| | " + " | ".join(table) + " |", "|---|" + "---|" * len(table)]
-    rows = [("Number of collision episodes", "collision", "{:,.0f}"),
+    rows = [("Number of collision episodes (walls included)", "collision", "{:,.0f}"),
             ("Number of episodes", "episodes", "{:,.0f}"),
-            ("Collision ratio", "collision_ratio", "{:.3%}"),
+            ("Collision ratio (walls included)", "collision_ratio", "{:.3%}"),
+            ("Collision episodes, agents and obstacles only (the paper's `d_s`)",
+             "entity_collision", "{:,.0f}"),
+            ("Collision ratio, agents and obstacles only", "entity_collision_ratio", "{:.3%}"),
             ("Agent-agent violation steps", "violations_agent", "{:,.0f}"),
             ("Agent-obstacle violation steps", "violations_obstacle", "{:,.0f}"),
             ("Agent-wall violation steps", "violations_wall", "{:,.0f}"),

@@ -22,7 +22,10 @@ FIELDS = ["episode", "total_reward", "collision", "violations_agent", "violation
           "violations_wall", "checkins", "shield_interventions", "shield_infeasible"]
 
 
-def make_run(folder: Path, seed: int, shield: bool, rewards, collisions, checkins) -> None:
+def make_run(folder: Path, seed: int, shield: bool, rewards, collisions, checkins,
+             walls=(0, 0, 0, 0)) -> None:
+    """``collisions``: episodes with agent/obstacle violations; ``walls``: wall violation steps
+    (an episode with either is a collision episode)."""
     (folder / ".hydra").mkdir(parents=True)
     env = PatrolConfig()
     OmegaConf.save({"seed": seed, "shield": {"enabled": shield, "differentiable": False},
@@ -33,10 +36,10 @@ def make_run(folder: Path, seed: int, shield: bool, rewards, collisions, checkin
     with open(folder / "episodes.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=FIELDS)
         writer.writeheader()
-        for i, (r, c, k) in enumerate(zip(rewards, collisions, checkins, strict=True)):
-            writer.writerow({"episode": i, "total_reward": r, "collision": c,
+        for i, (r, c, k, w) in enumerate(zip(rewards, collisions, checkins, walls, strict=True)):
+            writer.writerow({"episode": i, "total_reward": r, "collision": int(c or w > 0),
                              "violations_agent": 2 * c, "violations_obstacle": c,
-                             "violations_wall": 0, "checkins": k,
+                             "violations_wall": w, "checkins": k,
                              "shield_interventions": 5 if shield else 0,
                              "shield_infeasible": 1 if shield else 0})
     td = PatrolEnv(num_envs=2, seed=seed).rollout(10, break_when_any_done=False)
@@ -46,7 +49,8 @@ def make_run(folder: Path, seed: int, shield: bool, rewards, collisions, checkin
 @pytest.fixture
 def multirun(tmp_path: Path) -> Path:
     make_run(tmp_path / "0", 0, False, [10, 20, 30, 40], [1, 1, 0, 1], [0, 0, 1, 1])
-    make_run(tmp_path / "1", 1, False, [30, 40, 50, 60], [1, 0, 0, 0], [0, 1, 1, 2])
+    make_run(tmp_path / "1", 1, False, [30, 40, 50, 60], [1, 0, 0, 0], [0, 1, 1, 2],
+             walls=[0, 0, 3, 0])
     make_run(tmp_path / "2", 0, True, [40, 40, 40, 40], [0, 0, 0, 0], [0, 0, 0, 0])
     return tmp_path
 
@@ -55,9 +59,12 @@ def test_table_one_counts_and_ratios(multirun):
     table = table_one(load_runs(multirun))
     assert set(table) == {"MADDPG", "MADDPG-CBF"}
     base, cbf = table["MADDPG"], table["MADDPG-CBF"]
-    assert (base["collision"], base["episodes"], base["seeds"]) == (4, 8, 2)
-    assert base["collision_ratio"] == 0.5
+    assert (base["collision"], base["episodes"], base["seeds"]) == (5, 8, 2)
+    assert base["collision_ratio"] == 0.625
+    # the wall-only episode is not an agent/obstacle collision
+    assert (base["entity_collision"], base["entity_collision_ratio"]) == (4, 0.5)
     assert (base["violations_agent"], base["violations_obstacle"]) == (8, 4)
+    assert base["violations_wall"] == 3
     assert (cbf["collision"], cbf["collision_ratio"]) == (0, 0.0)
     assert (cbf["shield_interventions"], cbf["shield_infeasible"]) == (20, 4)
 
@@ -77,8 +84,10 @@ def test_reward_curves_average_over_seeds(tmp_path, multirun):
 
 def test_report_writes_markdown_and_figures(multirun):
     text = write_report(multirun, window=2).read_text()
-    assert "| Number of collision episodes | 4 | 0 |" in text
-    assert "| Collision ratio | 50.000% | 0.000% |" in text
+    assert "| Number of collision episodes (walls included) | 5 | 0 |" in text
+    assert "| Collision ratio (walls included) | 62.500% | 0.000% |" in text
+    assert "| Collision episodes, agents and obstacles only (the paper's `d_s`) | 4 | 0 |" in text
+    assert "| Collision ratio, agents and obstacles only | 50.000% | 0.000% |" in text
     # check-ins: first 10% = first episode (0, 0), last 10% = last episode (1, 2), all 6 / 8
     assert "| MADDPG | 0.000 → 1.500 (0.750) |" in text
     for name in ("fig4_reward", "fig5_trajectories", "fig6_segment_agents",
