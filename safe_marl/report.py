@@ -73,9 +73,10 @@ def table_one(runs: list[Run]) -> dict[str, dict[str, float]]:
                                            **{k: 0.0 for k in COUNTED}})
         row["episodes"] += len(run.columns["episode"])
         row["seeds"] += 1
+        column = {key: run.columns.get(key, np.zeros(1)) for key in COUNTED}
         for key in COUNTED:
-            row[key] += float(run.columns.get(key, np.zeros(1)).sum())
-        entity_steps = run.columns["violations_agent"] + run.columns["violations_obstacle"]
+            row[key] += float(column[key].sum())
+        entity_steps = column["violations_agent"] + column["violations_obstacle"]
         row["entity_collision"] += float((entity_steps > 0).sum())
     for row in table.values():
         row["collision_ratio"] = row["collision"] / row["episodes"]
