@@ -38,7 +38,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.optimize import nnls
 
-from safe_marl.safety.qp import solve_safety_qp
+from safe_marl.safety.qp import _search, solve_safety_qp
 from safe_marl.safety.reference import solve_reference
 
 F64, F32 = torch.float64, torch.float32
@@ -598,3 +598,19 @@ def test_compiled_solver_matches_eager() -> None:
     for g_eager, g_compiled in zip(*grads, strict=True):
         assert g_eager.abs().sum() > 0
         torch.testing.assert_close(g_compiled, g_eager, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("case", ["many", "near_parallel", "infeasible"])
+@pytest.mark.parametrize("dtype", [F64, F32])
+def test_unrolled_plane_search_finds_the_same_active_sets(case: str, dtype: torch.dtype) -> None:
+    """The plane search written for ``torch.compile`` (one restricted problem per row, on
+    ``[N]`` components) and the batched one pick the same active set, sphere flag and emptiness
+    on every instance: the float32 certificate would otherwise hide a wrong set behind its
+    float64 re-search (eager here: it is the same code either way)."""
+    u, A, b, a_max = (torch.as_tensor(x, dtype=dtype)
+                      for x in make_instances(case, "norm", 2, 2_000, seed=11))
+    args = (u.T.contiguous(), A.permute(2, 1, 0).contiguous(), b.T.contiguous(), a_max)
+    batched, unrolled = _search(*args, 1e-9), _search(*args, 1e-9, unroll=True)
+    assert (batched[0] < A.shape[1]).any(0).float().mean() > 0.5  # rows were active
+    for x, y in zip(batched, unrolled, strict=True):
+        assert torch.equal(x, y)

@@ -185,22 +185,39 @@ def _restrict(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, a: Tensor, be
             (radius**2 - beta**2).clamp_min(0).sqrt())
 
 
-def _interval(slope: Tensor, b: Tensor, radius: Tensor, tol: Tensor, rows_in: Tensor
-              ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The 1-D set ``{s: slope_i s <= b_i (rows_in), |s| <= radius}``: every row's upper and
-    lower bound ``[k, *B]`` (``+-inf`` where it sets none), the bounds ``lo``, ``hi`` and whether
-    it is non-empty ``[*B]``."""
-    eps, inf = _MIN_DET[slope.dtype] ** 0.5, float("inf")
-    up, down = (slope > eps) & rows_in, (slope < -eps) & rows_in
-    flat_miss = rows_in & ~(up | down) & (b < -tol)
-    ratio = b / slope
-    upper, lower = torch.where(up, ratio, inf), torch.where(down, ratio, -inf)
-    lo, hi = torch.maximum(lower.amax(0), -radius), torch.minimum(upper.amin(0), radius)
-    return upper, lower, lo, hi, (lo <= hi + tol) & ~flat_miss.any(0)
+def _interval(y_hat: Tensor, slope: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
+              rows_in: Tensor, no_row: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Project ``y_hat`` ``[*B]`` onto the 1-D set ``{s: slope_i s <= b_i (rows_in), |s| <=
+    radius}`` (``slope``, ``b`` ``[k, *B]``). The rows are visited one by one, keeping the tightest
+    bounds so far and the rows that set them: a reduction would materialise every row's bound,
+    this loop fuses into one pass under ``torch.compile``.
+
+    Returns ``s`` ``[*B]``, its active row ``[1, *B]`` (``no_row`` = none), whether the sphere
+    ``|s| = radius`` is active and whether the set is non-empty ``[*B]``.
+    """
+    eps = _MIN_DET[y_hat.dtype] ** 0.5
+    lo, hi = torch.full_like(y_hat, -math.inf), torch.full_like(y_hat, math.inf)
+    lo_row = hi_row = torch.full_like(y_hat, no_row, dtype=torch.int32)
+    feasible = torch.ones_like(y_hat, dtype=torch.bool)
+    for i in range(len(slope)):
+        ratio = b[i] / slope[i]
+        up, down = rows_in[i] & (slope[i] > eps), rows_in[i] & (slope[i] < -eps)
+        tighter_hi, tighter_lo = up & (ratio < hi), down & (ratio > lo)
+        hi, hi_row = torch.where(tighter_hi, ratio, hi), torch.where(tighter_hi, i, hi_row)
+        lo, lo_row = torch.where(tighter_lo, ratio, lo), torch.where(tighter_lo, i, lo_row)
+        feasible = feasible & ~(rows_in[i] & ~(up | down) & (b[i] < -tol))
+    lo_sphere, hi_sphere = lo < -radius, hi > radius  # a row at the sphere's end counts as the row
+    lo, hi = torch.maximum(lo, -radius), torch.minimum(hi, radius)
+    below, above = y_hat < lo, (y_hat >= lo) & (y_hat > hi)
+    row = torch.where(below & ~lo_sphere, lo_row,
+                      torch.where(above & ~hi_sphere, hi_row, no_row))
+    sphere = (below & lo_sphere) | (above & hi_sphere)
+    return y_hat.clamp(lo, hi), row.unsqueeze(0), sphere, feasible & (lo <= hi + tol)
 
 
 def _project(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
-             rows_in: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+             rows_in: Tensor | None = None, unroll: bool = False
+             ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Project ``u_hat`` onto ``{A u <= b, ||u|| <= radius}`` exactly (call without autograd).
 
     Component-first: ``u_hat`` ``[d, *B]`` (``d >= 2``), ``A`` ``[d, k, *B]``, ``b``
@@ -208,40 +225,81 @@ def _project(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
     ``[k, *B]``) selects the rows that count. With ``u_j`` the projection onto the ball and rows
     ``0..j``, ``u_j = u_{j-1}`` if that satisfies row ``j``; otherwise row ``j`` is active at
     ``u_j``, which then solves the problem restricted to row ``j``'s hyperplane with rows
-    ``0..j-1``; if that is empty, so is the whole set. The ``k`` restricted problems are solved at
-    once (recursively, down to intervals), the choice runs row by row: ``O(k^d)`` elementwise work
-    per instance in ``O(k d)`` batched operations, no index bookkeeping (it would not fuse under
-    ``torch.compile``; :func:`_active_set` recovers the active set). ``tol`` only judges
-    emptiness; a row counts as violated when it is, exactly.
+    ``0..j-1``; if that is empty, so is the whole set. The restricted problems do not depend on
+    ``u_j`` (recursively, down to intervals); only the choice runs row by row: ``O(k^d)``
+    elementwise work per instance, no index bookkeeping (it would not fuse under
+    ``torch.compile``). ``tol`` only judges emptiness; a row counts as violated when it is,
+    exactly.
 
-    Returns the projection ``[d, *B]``, the row that moved it last ``[*B]`` (``k`` = none) and
-    whether the set is non-empty ``[*B]``.
+    ``unroll`` (``d = 2``): solve the ``k`` restricted problems one by one on their ``j`` rows,
+    ``k^2 / 2`` operations on ``[*B]`` that ``torch.compile`` fuses into one pass over the batch;
+    otherwise all at once as ``[k, *B]`` problems with the later rows masked (``O(k)`` operations:
+    fewer dispatches when eager, twice the arithmetic).
+
+    Returns the projection ``[d, *B]``, its active set: rows ``[d, *B]`` (``k`` = empty slot) and
+    whether the sphere is active ``[*B]``, and whether the set is non-empty ``[*B]``.
     """
     d, k = A.shape[:2]
     n = _dot(u_hat, u_hat).sqrt()
-    u = torch.where(n > radius, u_hat * (radius / n), u_hat)
-    last = torch.full_like(n, k, dtype=torch.long)
+    sphere = n > radius
+    u = torch.where(sphere, u_hat * (radius / n), u_hat)
+    # int32, not int64: a 16-lane vector of int64 row indices costs four registers when compiled
+    first = torch.full_like(n, k, dtype=torch.int32)  # the row that moved u last
+    rest = torch.full_like(u_hat[1:], k, dtype=torch.int32)  # its restricted problem's rows
     if k == 0:
-        return u, last, torch.ones_like(n, dtype=torch.bool)
+        return u, torch.cat([first.unsqueeze(0), rest]), sphere, torch.ones_like(sphere)
     A, b, live, feasible = _unit_rows(A, b, tol, rows_in)
-    # row j's restricted problem has the rows i < j and batch (j, *B)
-    T, y_hat, sub_A, sub_b, sub_r = _restrict(u_hat.unsqueeze(1), A.unsqueeze(2), b.unsqueeze(1),
-                                              radius.unsqueeze(0), A, b)
-    i_before_j = _row_index(k, b.dim(), A.device) < _row_index(k, b.dim() - 1, A.device)
-    sub_in = i_before_j & live.unsqueeze(1)  # [i, j, *B]
-    if d == 2:
-        _, _, lo, hi, sub_ok = _interval(sub_A[0], sub_b, sub_r, tol, sub_in)
-        y = y_hat.clamp(lo, hi)
-    else:
-        y, _, sub_ok = _project(y_hat, sub_A, sub_b, sub_r, tol, sub_in)
-    lifted = b * A + _dot(y.unsqueeze(1), T)  # [d, j, *B]
-    sub_ok = sub_ok & (b.abs() <= radius + tol)  # the plane meets the ball
-    for j in range(k):
+    if unroll and d == 2:
+        restricted = [_restricted_line(u_hat, A, b, radius, tol, live, j) for j in range(k)]
+    else:  # row j's restricted problem has the rows i < j and batch (j, *B)
+        i_before_j = _row_index(k, b.dim(), A.device) < _row_index(k, b.dim() - 1, A.device)
+        lifted, sub_rows, sub_sphere, sub_ok = _restricted(
+            u_hat.unsqueeze(1), A.unsqueeze(2), b.unsqueeze(1), radius.unsqueeze(0), tol,
+            i_before_j & live.unsqueeze(1), A, b)
+        restricted = [(lifted[:, j], sub_rows[:, j], sub_sphere[j], sub_ok[j]) for j in range(k)]
+    # vectors as lists of components: every operation of the loop then has the shape [*B]
+    u, rest = list(u), list(rest)
+    for j, (lifted, sub_rows, sub_sphere, sub_ok) in enumerate(restricted):
         violated = live[j] & (_dot(A[:, j], u) > b[j])
-        u = torch.where(violated, lifted[:, j], u)
-        last = torch.where(violated, j, last)
-        feasible = feasible & (~violated | sub_ok[j])
-    return u, last, feasible
+        u = [torch.where(violated, new, old) for new, old in zip(lifted, u, strict=True)]
+        rest = [torch.where(violated, new, old) for new, old in zip(sub_rows, rest, strict=True)]
+        first = torch.where(violated, j, first)
+        sphere = torch.where(violated, sub_sphere, sphere)
+        feasible = feasible & (~violated | sub_ok)
+    return torch.stack(u), torch.stack([first, *rest]), sphere, feasible
+
+
+def _restricted_line(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
+                     live: Tensor, j: int) -> tuple[list[Tensor], Tensor, Tensor, Tensor]:
+    """:func:`_restricted` for row ``j`` of a plane problem (``d = 2``, unit rows) written on
+    ``[*B]`` components, so that it fuses with the rest of the search: the line is
+    ``u = b_j a_j + s t_j`` with ``t_j = (-a_j1, a_j0)`` (:func:`_hyperplane_basis`), row
+    ``i < j`` reads ``(t_j . a_i) s <= b_i - b_j a_j . a_i``."""
+    (ax, ay), beta = A, b[j]
+    tx, ty = -ay[j], ax[j]
+    slope = [tx * ax[i] + ty * ay[i] for i in range(j)]
+    rhs = [b[i] - beta * (ax[i] * ax[j] + ay[i] * ay[j]) for i in range(j)]
+    sub_r = (radius**2 - beta**2).clamp_min(0).sqrt()
+    s, rows, sphere, ok = _interval(tx * u_hat[0] + ty * u_hat[1], slope, rhs, sub_r, tol, live,
+                                    len(b))
+    return [beta * ax[j] + s * tx, beta * ay[j] + s * ty], rows, sphere, ok & (
+        beta.abs() <= radius + tol)
+
+
+def _restricted(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
+                rows_in: Tensor, a: Tensor, beta: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`_project` restricted to the hyperplane(s) ``{a.u = beta}`` (unit ``a``
+    ``[d, *P]``, broadcast against the problem): the solution lifted back ``[d, *P]``, its active
+    rows ``[d - 1, *P]`` and sphere flag, and whether the restricted set is non-empty."""
+    T, y_hat, sub_A, sub_b, sub_r = _restrict(u_hat, A, b, radius, a, beta)
+    if len(a) == 2:
+        y, rows, sphere, ok = _interval(y_hat[0], sub_A[0], sub_b, sub_r, tol, rows_in,
+                                        len(sub_b))
+        y = y.unsqueeze(0)
+    else:
+        y, rows, sphere, ok = _project(y_hat, sub_A, sub_b, sub_r, tol, rows_in)
+    lifted = beta * a + _dot(y.unsqueeze(1), T)
+    return lifted, rows, sphere, ok & (beta.abs() <= radius + tol)  # the plane meets the ball
 
 
 def _row_index(k: int, trailing: int, device: torch.device) -> Tensor:
@@ -249,44 +307,13 @@ def _row_index(k: int, trailing: int, device: torch.device) -> Tensor:
     return torch.arange(k, device=device).view(k, *[1] * trailing)
 
 
-def _active_set(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor, last: Tensor,
-                rows_in: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """Active rows ``[d, *B]`` (``k`` = none) and ball flag ``[*B]`` of :func:`_project`'s
-    solution (same arguments, and its ``last``): row ``last`` and, recursively, the active set
-    of its restricted problem, recomputed for that one row per instance."""
-    d, k = A.shape[:2]
-    outside = _dot(u_hat, u_hat).sqrt() > radius
-    if k == 0:
-        return torch.full_like(u_hat, k, dtype=torch.long), outside
-    A, b, live, _ = _unit_rows(A, b, tol, rows_in)
-    j = last.clamp_max(k - 1)
-    a = A.gather(1, j.expand(d, *j.shape).unsqueeze(1)).squeeze(1)
-    beta = b.gather(0, j.unsqueeze(0)).squeeze(0)
-    _, y_hat, sub_A, sub_b, sub_r = _restrict(u_hat, A, b, radius, a, beta)
-    sub_in = (_row_index(k, j.dim(), A.device) < j) & live
-    if d == 2:
-        upper, lower, lo, hi, _ = _interval(sub_A[0], sub_b, sub_r, tol, sub_in)
-        (lo_row, lo_arg), (hi_row, hi_arg) = lower.max(0), upper.min(0)
-        below, above = y_hat[0] < lo, (y_hat[0] >= lo) & (y_hat[0] > hi)
-        sub_rows = torch.where(below & (lo_row >= -sub_r), lo_arg,
-                               torch.where(above & (hi_row <= sub_r), hi_arg, k)).unsqueeze(0)
-        sub_sphere = (below & (lo_row < -sub_r)) | (above & (hi_row > sub_r))
-    else:
-        sub_last = _project(y_hat, sub_A, sub_b, sub_r, tol, sub_in)[1]
-        sub_rows, sub_sphere = _active_set(y_hat, sub_A, sub_b, sub_r, tol, sub_last, sub_in)
-    none = last == k
-    rows = torch.where(none, k, torch.cat([j.unsqueeze(0), sub_rows]))
-    return rows, torch.where(none, outside, sub_sphere)
-
-
-def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol_unit: float
-            ) -> tuple[Tensor, Tensor, Tensor]:
-    """Active rows ``[d, N]``, ball flags and feasibility ``[N]`` (:func:`_project` arguments,
-    the tolerance from its unit)."""
-    tol = _tolerance(u_hat, radius, tol_unit)
-    _, last, feasible = _project(u_hat, A, b, radius, tol)
-    rows, on_sphere = _active_set(u_hat, A, b, radius, tol, last)
-    return rows, on_sphere, feasible
+def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol_unit: float,
+            unroll: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+    """Active rows ``[d, N]`` (long), ball flags and feasibility ``[N]`` (:func:`_project`
+    arguments, the tolerance from its unit)."""
+    _, rows, sphere, feasible = _project(u_hat, A, b, radius, _tolerance(u_hat, radius, tol_unit),
+                                         unroll=unroll)
+    return rows.long(), sphere, feasible
 
 
 @functools.cache
@@ -295,7 +322,10 @@ def _compiled(fn: Callable[..., object]) -> Callable[..., object]:
     # one graph per row count, dimension and dtype (the batch size becomes dynamic on its first
     # change): more than dynamo's default of 8, past which it would silently run eagerly
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-    return torch.compile(fn)
+    # inductor splits kernels past 64 nodes (its default): the unrolled search is a few thousand
+    # elementwise nodes on [N], which then pass through memory between ~10 loops; fused into one
+    # loop every intermediate stays in registers (~10x faster at 65,536 instances)
+    return torch.compile(fn, options={"max_fusion_size": 1 << 16})
 
 
 def _slot_rows(A: Tensor, b: Tensor, sets: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -359,7 +389,7 @@ def _least_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, unit: fl
     for _ in range(math.ceil(42 / math.log2(sections))):
         t = lo + (hi - lo) * frac  # [sections - 1, n]
         ok = _project(zero, A.unsqueeze(2), (b.unsqueeze(1) + lin.unsqueeze(1) * t),
-                      radius, tol)[2]
+                      radius, tol)[3]
         below = (~ok).sum(0)  # sections known infeasible
         lo, hi = lo + (hi - lo) * below / sections, lo + (hi - lo) * (below + 1) / sections
     # the test above accepts points violating by up to its tolerance, so ``hi`` may undercut the
@@ -460,8 +490,9 @@ def solve_safety_qp(
         """Search instances ``idx`` in ``dtype``, with right sides ``b`` if given."""
         # gathered outside: inside a compiled search the gather repeats in every fused loop
         x = [t[..., idx].to(dtype).contiguous() for t in (u0, A0, b0 if b is None else b, r0)]
-        run = _compiled(_search) if compile and dtype == out_dtype else _search
-        return run(*x, tol_unit)
+        if compile and dtype == out_dtype:
+            return _compiled(_search)(*x, tol_unit, unroll=True)
+        return _search(*x, tol_unit)
 
     with torch.no_grad():
         u0, A0, b0, r0 = (x.detach() for x in (u_c, A_c, b_c, r_c))
