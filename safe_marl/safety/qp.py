@@ -399,6 +399,55 @@ def _least_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, unit: fl
     return hi + 2 * tol[0]
 
 
+def _prepare(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radius: Tensor,
+             bound: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Instances ``[N, d]``, ``[N, k, d]``, ``[N, k]``, ``[N]`` as float64 unit rows, the box
+    bound as ``2 d`` more rows (and no sphere), component-first: ``[d, N]``, ``[d, k', N]``,
+    ``[k', N]``, ``[N]``, contiguous (differentiable). Its own graph under ``compile=True``: fused
+    into the search, every read of a row would be a strided gather from the ``[N, k, d]`` input."""
+    # the closed forms are evaluated in float64: two near-parallel rows divide by det ~ angle^2
+    # and cancel catastrophically in float32 (1e-2 errors at angle 1e-2)
+    u_hat, A, b, radius = (x.to(torch.float64) for x in (u_hat, A, b, radius))
+    # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1
+    norm = A.norm(dim=-1)  # zero rows: a zero (sub)gradient, where a bare sqrt gives NaN
+    keep = norm > 0 if row_mask is None else row_mask & (norm > 0)
+    A = torch.where(keep.unsqueeze(-1), A / torch.where(keep, norm, 1).unsqueeze(-1), 0)
+    b = torch.where(keep, b / torch.where(keep, norm, 1), 1)
+    if bound == "box":  # the box is 2 d more rows, the sphere is off
+        n, d = u_hat.shape
+        eye = torch.eye(d, dtype=A.dtype, device=A.device).expand(n, d, d)
+        A = torch.cat([A, eye, -eye], -2)
+        b = torch.cat([b, radius.unsqueeze(-1).expand(n, 2 * d)], -1)
+        radius = torch.full_like(radius, math.inf)
+    return (u_hat.T.contiguous(), A.permute(2, 1, 0).contiguous(), b.T.contiguous(),
+            radius.contiguous())
+
+
+def _solve(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.dtype,
+           unroll: bool = False) -> tuple[Tensor, ...]:
+    """The pass over the whole prepared batch (:func:`_prepare`), searched in ``dtype``, one
+    graph under ``solve_safety_qp(compile=True)``: the float64 solution ``[d, N]``
+    (differentiable), the search's active rows ``[d, N]`` and sphere flags, whether it found the
+    set non-empty, and which instances need the eager repair (an empty set, or a float32 active
+    set that fails the float64 certificate)."""
+    with torch.no_grad():
+        x = [t.detach() for t in (u_c, A_c, b_c, r_c)]
+        # minimal interference: a nominal action that satisfies everything is returned as is
+        # (a float32 nominal is judged at float32 precision)
+        todo = ~_is_feasible(*x, _tolerance(x[0], x[3], _TOL[dtype]))
+        sets, on_sphere, found = _search(*(t.to(dtype) for t in x), _TOL[dtype], unroll)
+        sets, on_sphere = torch.where(todo, sets, A_c.shape[1]), on_sphere & todo
+        found = found | ~todo
+    u = _closed_form(u_c, A_c, b_c, r_c, sets, on_sphere)
+    with torch.no_grad():
+        if dtype == torch.float64:
+            repair = ~found
+        else:  # a float32 search can pick a wrong set among near-parallel rows
+            repair = todo & ~(found & _kkt_holds(*x[:1], u.detach(), *x[1:], sets, on_sphere,
+                                                 _TOL[torch.float64]))
+    return u, sets, on_sphere, found, repair
+
+
 def solve_safety_qp(
     u_hat: Tensor,
     A: Tensor,
@@ -423,10 +472,11 @@ def solve_safety_qp(
         bound: ``"norm"`` for ``||u||_2 <= a_max`` (the paper) or ``"box"`` for
             ``|u_i| <= a_max``.
         chunk_size: bounds the search's memory (instances times ``k^(d-1)``), not results.
-        compile: run the search, the closed form and its float32 certificate through
-            ``torch.compile`` (inductor fuses their elementwise operations into a few loops,
-            which also removes most per-operation dispatch: faster at every batch size; one
-            compile of ~10-30 s per row count, dimension and dtype; needs a C++ compiler on CPU).
+        compile: run the pass over the batch (preparation, search, closed form and float32
+            certificate) as one ``torch.compile`` graph (inductor fuses its elementwise
+            operations into a few loops, which also removes most per-operation dispatch: faster
+            at every batch size; one compile of ~20-60 s per row count, dimension, dtype and
+            bound; needs a C++ compiler on CPU). The rare repaired instances stay eager.
         relax_weight: ``[*B, k]`` positive weights of the least-violation fallback (default 1):
             an infeasible instance relaxes normalised row ``i`` by ``t w_i`` with the smallest
             feasible ``t``, so rows with small weights give way last.
@@ -454,85 +504,46 @@ def solve_safety_qp(
     radius = torch.as_tensor(a_max, dtype=u_hat.dtype, device=u_hat.device).expand(batch)
     if (radius <= 0).any():
         raise ValueError("a_max must be > 0")
-    # the closed forms are evaluated in float64: two near-parallel rows divide by det ~ angle^2
-    # and cancel catastrophically in float32 (1e-2 errors at angle 1e-2)
-    out_dtype, nominal_tol, unit = u_hat.dtype, _TOL[u_hat.dtype], _TOL[torch.float64]
-    u_hat, A, b, radius = (x.to(torch.float64) for x in (u_hat, A, b, radius))
-
-    # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1
-    norm = A.norm(dim=-1)  # zero rows: a zero (sub)gradient, where a bare sqrt gives NaN
-    keep = norm > 0 if row_mask is None else row_mask & (norm > 0)
-    A = torch.where(keep.unsqueeze(-1), A / torch.where(keep, norm, 1).unsqueeze(-1), 0)
-    b = torch.where(keep, b / torch.where(keep, norm, 1), 1)
-    with_norm = bound == "norm"
-    k_lin = A.shape[-2]  # the relaxation of infeasible instances is on these rows only
-    if not with_norm:  # the box is 2 d more rows, the sphere is off
-        eye = torch.eye(d, dtype=A.dtype, device=A.device).expand(*batch, d, d)
-        A = torch.cat([A, eye, -eye], -2)
-        b = torch.cat([b, radius.unsqueeze(-1).expand(*batch, 2 * d)], -1)
-        radius = torch.full_like(radius, float("inf"))
-
-    # component-first from here: [d, N], [d, k, N], [k, N]
-    N = batch.numel()
-    k = A.shape[-2]  # explicit shapes: reshape(-1, 0, d) is ambiguous
-    u_c, A_c, b_c = u_hat.reshape(N, d).T, A.reshape(N, k, d).permute(2, 1, 0), b.reshape(N, k).T
-    r_c = radius.reshape(N)
-    sets = torch.full((d, N), k, dtype=torch.long, device=A.device)  # default: no active row
-    on_sphere = torch.zeros(N, dtype=torch.bool, device=A.device)
-    found = torch.ones(N, dtype=torch.bool, device=A.device)
-    relax = torch.zeros_like(r_c)
-    weight = (b.new_ones(N, k_lin) if relax_weight is None
-              else relax_weight.detach().to(b.dtype).reshape(N, k_lin))
-    lin = torch.cat([weight, weight.new_zeros(N, k - k_lin)], -1).T  # [k, N], 0 on box rows
-
-    def search(idx: Tensor, dtype: torch.dtype, tol_unit: float, b: Tensor | None = None
-               ) -> tuple[Tensor, Tensor, Tensor]:
-        """Search instances ``idx`` in ``dtype``, with right sides ``b`` if given."""
-        # gathered outside: inside a compiled search the gather repeats in every fused loop
-        x = [t[..., idx].to(dtype).contiguous() for t in (u0, A0, b0 if b is None else b, r0)]
-        if compile and dtype == out_dtype:
-            return _compiled(_search)(*x, tol_unit, unroll=True)
-        return _search(*x, tol_unit)
-
-    with torch.no_grad():
-        u0, A0, b0, r0 = (x.detach() for x in (u_c, A_c, b_c, r_c))
-        # minimal interference: a nominal action that satisfies everything is returned as is
-        # (a float32 nominal is judged at float32 precision)
-        todo = ~_is_feasible(u0, A0, b0, r0, _tolerance(u0, r0, nominal_tol))
-        # the search runs in the input's dtype, in chunks that bound its k^(d-1) sub-rows
-        step = max(1, chunk_size // max(1, k) ** (d - 1))
-        for chunk in todo.nonzero().squeeze(-1).split(step):
-            sets[:, chunk], on_sphere[chunk], found[chunk] = search(chunk, out_dtype, nominal_tol)
-    # copies: autograd keeps the indices, which the repair below updates in place
-    closed_form = _compiled(_closed_form) if compile else _closed_form
-    u = closed_form(u_c, A_c, b_c, r_c, sets.clone(), on_sphere.clone())
-    with torch.no_grad():
-        redo = torch.zeros_like(todo)
-        if out_dtype != torch.float64:
-            # a float32 search can pick a wrong active set among near-parallel rows: certify its
-            # float64 closed form (KKT) and search the rest again in float64
-            kkt_holds = _compiled(_kkt_holds) if compile else _kkt_holds
-            redo = todo & ~(found & kkt_holds(u0, u.detach(), A0, b0, r0, sets, on_sphere, unit))
-            idx = redo.nonzero().squeeze(-1)
-            if len(idx):
-                sets[:, idx], on_sphere[idx], found[idx] = search(idx, torch.float64, unit)
-        bad = (~found).nonzero().squeeze(-1)
-        # finer tolerance: the relaxed set is a sliver, its projection ill-conditioned
-        fine = unit * 1e-3
-        if len(bad):
-            for chunk in bad.split(max(1, step // _SECTIONS)):  # sections multiply the memory
-                relax[chunk] = _least_violation(A0[..., chunk], b0[..., chunk], r0[chunk],
-                                                lin[:, chunk], fine)
-            sets[:, bad], on_sphere[bad], _ = search(bad, torch.float64, fine, b0 + relax * lin)
-        fix = (redo | ~found).nonzero().squeeze(-1)
+    N, k_lin = batch.numel(), A.shape[-2]  # explicit shapes: reshape(-1, 0, d) is ambiguous
+    k = k_lin + (2 * d if bound == "box" else 0)  # the box bound becomes rows
+    flat = [u_hat.reshape(N, d), A.reshape(N, k_lin, d), b.reshape(N, k_lin),
+            None if row_mask is None else row_mask.reshape(N, k_lin), radius.reshape(N)]
+    # chunks bound the eager search's memory (instances times k^(d-1) sub-rows)
+    step = max(1, chunk_size // max(1, k) ** (d - 1))
+    prepare, solve = (_compiled(_prepare), _compiled(_solve)) if compile else (_prepare, _solve)
+    parts = [solve(*prepare(*(None if x is None else x[i:i + step] for x in flat), bound),
+                   u_hat.dtype, unroll=compile) for i in range(0, N, step)]
+    u, sets, on_sphere, found, repair = (p[0] if len(p) == 1 else torch.cat(p, -1)
+                                         for p in zip(*parts, strict=True))
+    relax = u.new_zeros(N).detach()
+    fix = repair.nonzero().squeeze(-1)
     if len(fix):  # few instances, a count new at every call: eager, not one more compile
-        u = u.index_copy(1, fix, _closed_form(
-            u_c[:, fix], A_c[..., fix], b_c[:, fix] + relax[fix] * lin[:, fix], r_c[fix],
-            sets[:, fix], on_sphere[fix]))
+        # searched again in float64, and the empty ones relaxed first (least violation)
+        u_f, A_f, b_f, r_f = _prepare(*(None if x is None else x[fix] for x in flat), bound)
+        with torch.no_grad():
+            x = [t.detach() for t in (u_f, A_f, b_f, r_f)]
+            sets, on_sphere, found = sets.clone(), on_sphere.clone(), found.clone()
+            sets[:, fix], on_sphere[fix], found[fix] = _search(*x, _TOL[torch.float64])
+            weight = (b_f.new_ones(len(fix), k_lin) if relax_weight is None
+                      else relax_weight.detach().to(b_f.dtype).reshape(N, k_lin)[fix])
+            lin = torch.cat([weight, weight.new_zeros(len(fix), k - k_lin)], -1).T  # 0 on box
+            bad = (~found[fix]).nonzero().squeeze(-1)
+            # finer tolerance: the relaxed set is a sliver, its projection ill-conditioned
+            fine = _TOL[torch.float64] * 1e-3
+            relax_f = torch.zeros_like(r_f)
+            for chunk in bad.split(max(1, step // _SECTIONS)):  # sections multiply the memory
+                relax_f[chunk] = _least_violation(A_f[..., chunk], b_f[..., chunk], r_f[chunk],
+                                                  lin[:, chunk], fine)
+            if len(bad):
+                sets[:, fix[bad]], on_sphere[fix[bad]], _ = _search(
+                    x[0][:, bad], x[1][..., bad], (x[2] + relax_f * lin)[:, bad], x[3][bad], fine)
+            relax[fix] = relax_f
+        u = u.index_copy(1, fix, _closed_form(u_f, A_f, b_f + relax_f * lin, r_f, sets[:, fix],
+                                              on_sphere[fix]))
     return QPSolution(
-        action=u.T.reshape(*batch, d).to(out_dtype),
+        action=u.T.reshape(*batch, d).to(u_hat.dtype),
         infeasible=(~found).reshape(batch),
         active_rows=(sets < k).sum(0).reshape(batch),
         norm_active=on_sphere.reshape(batch),
-        relaxation=relax.reshape(batch).to(out_dtype),
+        relaxation=relax.reshape(batch).to(u_hat.dtype),
     )
