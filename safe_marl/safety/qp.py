@@ -407,20 +407,20 @@ def _prepare(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radiu
     into the search, every read of a row would be a strided gather from the ``[N, k, d]`` input."""
     # the closed forms are evaluated in float64: two near-parallel rows divide by det ~ angle^2
     # and cancel catastrophically in float32 (1e-2 errors at angle 1e-2)
-    u_hat, A, b, radius = (x.to(torch.float64) for x in (u_hat, A, b, radius))
+    # component-first before any arithmetic, so that it runs on contiguous [k, N] blocks
+    u_c, A_c, b_c, r_c = (x.to(torch.float64) for x in (u_hat.T, A.permute(2, 1, 0), b.T, radius))
     # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1
-    norm = A.norm(dim=-1)  # zero rows: a zero (sub)gradient, where a bare sqrt gives NaN
-    keep = norm > 0 if row_mask is None else row_mask & (norm > 0)
-    A = torch.where(keep.unsqueeze(-1), A / torch.where(keep, norm, 1).unsqueeze(-1), 0)
-    b = torch.where(keep, b / torch.where(keep, norm, 1), 1)
+    square = _dot(A_c, A_c)
+    keep = square > 0 if row_mask is None else row_mask.T & (square > 0)
+    norm = torch.where(keep, square, 1).sqrt()  # zero rows: a zero gradient, not NaN
+    A_c, b_c = torch.where(keep, A_c / norm, 0), torch.where(keep, b_c / norm, 1)
     if bound == "box":  # the box is 2 d more rows, the sphere is off
-        n, d = u_hat.shape
-        eye = torch.eye(d, dtype=A.dtype, device=A.device).expand(n, d, d)
-        A = torch.cat([A, eye, -eye], -2)
-        b = torch.cat([b, radius.unsqueeze(-1).expand(n, 2 * d)], -1)
-        radius = torch.full_like(radius, math.inf)
-    return (u_hat.T.contiguous(), A.permute(2, 1, 0).contiguous(), b.T.contiguous(),
-            radius.contiguous())
+        d, N = u_c.shape
+        eye = torch.eye(d, dtype=A_c.dtype, device=A_c.device).unsqueeze(-1).expand(d, d, N)
+        A_c = torch.cat([A_c, eye, -eye], 1)
+        b_c = torch.cat([b_c, r_c.expand(2 * d, N)])
+        r_c = torch.full_like(r_c, math.inf)
+    return u_c.contiguous(), A_c.contiguous(), b_c.contiguous(), r_c.contiguous()
 
 
 def _solve(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.dtype,
