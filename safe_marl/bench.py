@@ -199,24 +199,26 @@ def _vmas_env(num_envs: int, n_agents: int):
 
 
 def bench_env(sizes: list[int], steps: int, repeats: int) -> list[dict]:
-    """``PatrolEnv`` (2 agents, 3 obstacles) alone, with ``CBFShield`` (eager and compiled) and
-    VMAS navigation (2 agents), at each env count."""
-    cfg, has_vmas = PatrolConfig(), importlib.util.find_spec("vmas") is not None
+    """``PatrolEnv`` (2 agents, 3 obstacles) alone and with ``CBFShield``, eager and compiled
+    (``env.compile``, ``shield.compile``), and VMAS navigation (2 agents), at each env count."""
+    has_vmas = importlib.util.find_spec("vmas") is not None
     rows = []
     for num_envs in sizes:
-        row = dict(num_envs=num_envs, agents=cfg.n_agents)
-        row["patrol"] = _step_rate(make_env(cfg, ShieldConfig(enabled=False), num_envs, 0),
-                                   steps, repeats, cfg.n_agents)
+        row = dict(num_envs=num_envs, agents=PatrolConfig().n_agents)
         for compile in (False, True):
-            env = make_env(cfg, ShieldConfig(compile=compile), num_envs, 0)
-            row["patrol_shield_compiled" if compile else "patrol_shield"] = _step_rate(
-                env, steps, repeats, cfg.n_agents)
+            cfg, suffix = PatrolConfig(compile=compile), "_compiled" if compile else ""
+            row["patrol" + suffix] = _step_rate(
+                make_env(cfg, ShieldConfig(enabled=False), num_envs, 0), steps, repeats,
+                cfg.n_agents)
+            row["patrol_shield" + suffix] = _step_rate(
+                make_env(cfg, ShieldConfig(compile=compile), num_envs, 0), steps, repeats,
+                cfg.n_agents)
         if has_vmas:
-            row["vmas_navigation"] = _step_rate(_vmas_env(num_envs, cfg.n_agents), steps,
-                                                repeats, cfg.n_agents)
-            row["patrol_vs_vmas"] = row["patrol"] / row["vmas_navigation"]
-        # per agent-step: the env step vs the shield's extra cost
-        row["shield_cost_vs_env_step"] = row["patrol"] / row["patrol_shield_compiled"] - 1
+            row["vmas_navigation"] = _step_rate(_vmas_env(num_envs, row["agents"]), steps,
+                                                repeats, row["agents"])
+            row["patrol_vs_vmas"] = row["patrol_compiled"] / row["vmas_navigation"]
+        # per agent-step: the shield's extra cost vs the env step it guards (both compiled)
+        row["shield_cost_vs_env_step"] = row["patrol_compiled"] / row["patrol_shield_compiled"] - 1
         rows.append(row)
     return rows
 

@@ -50,11 +50,12 @@ def test_env_rows(quick) -> None:
     rows = quick[1]["env"]
     assert [r["num_envs"] for r in rows] == [64, 1024]
     for r in rows:
-        for key in ("patrol", "patrol_shield", "patrol_shield_compiled", "vmas_navigation"):
+        for key in ("patrol", "patrol_compiled", "patrol_shield", "patrol_shield_compiled",
+                    "vmas_navigation"):
             assert _positive(r[key]), key
-        assert r["patrol_vs_vmas"] == pytest.approx(r["patrol"] / r["vmas_navigation"])
+        assert r["patrol_vs_vmas"] == pytest.approx(r["patrol_compiled"] / r["vmas_navigation"])
         assert r["shield_cost_vs_env_step"] == pytest.approx(
-            r["patrol"] / r["patrol_shield_compiled"] - 1)
+            r["patrol_compiled"] / r["patrol_shield_compiled"] - 1)
 
 
 def test_scaling_rows(quick) -> None:

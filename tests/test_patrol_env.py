@@ -435,6 +435,40 @@ def test_same_seed_same_rollout_different_seed_different_start():
     assert torch.equal(other.reset()["agents", "position"], first_a)
 
 
+def test_compiled_step_matches_eager():
+    """``compile=True`` runs the same transition and observation through ``torch.compile``:
+    every entry of a 40-step rollout (with collisions and reached targets) matches the eager
+    env to float32 round-off, and the bool and integer entries exactly."""
+    g = torch.Generator().manual_seed(2)
+    actions = torch.rand(40, 8, 2, 2, generator=g) * 3 - 1.5
+    rollouts = []
+    for compile in (False, True):
+        env = PatrolEnv(num_envs=8, seed=5, random_obstacles=True, compile=compile)
+        td, steps = env.reset(), []
+        for action in actions:
+            td.set(("agents", "action"), action)
+            td = env.step(td)
+            steps.append(td["next"].clone())
+            td = step_mdp(td)
+        rollouts.append(torch.stack(steps))
+    eager, compiled = rollouts
+    assert eager["collision"].any() and (eager["agents", "targets_reached"] > 0).any()
+    for key in eager.keys(True, True):
+        if eager[key].is_floating_point():
+            torch.testing.assert_close(compiled[key], eager[key], rtol=1e-5, atol=1e-4)
+        else:
+            assert torch.equal(compiled[key], eager[key]), key
+
+
+def test_off_diagonal_lists_the_other_agents_in_order():
+    x = torch.arange(2 * 4 * 4 * 3.0).view(2, 4, 4, 3)
+    others = physics.other_agents(4)
+    assert torch.equal(physics.off_diagonal(x, features=1), x[:, torch.arange(4)[:, None], others])
+    gaps = x[..., 0]
+    assert torch.equal(physics.off_diagonal(gaps), gaps.gather(-1, others.expand(2, 4, 3)))
+    assert physics.off_diagonal(torch.zeros(5, 1, 1)).shape == (5, 1, 0)
+
+
 # ---------------------------------------------------------------------------------- 8. bad input
 @pytest.mark.parametrize(
     "bad, message",

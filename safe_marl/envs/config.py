@@ -59,6 +59,9 @@ class PatrolConfig:
     noncooperative_policy: str = "pursuer"
     #: acceleration bound of the non-cooperative agents
     noncooperative_a_max: float = 0.25
+    #: run the step's arithmetic through ``torch.compile`` (faster from ~1,000 envs; one
+    #: compile of ~20 s on the first step; needs a C++ compiler on CPU)
+    compile: bool = False
 
     def __post_init__(self) -> None:
         self.validate()

@@ -7,6 +7,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from safe_marl.compiling import compiled
 from safe_marl.envs import patrol_task, physics
 from safe_marl.envs.config import PatrolConfig
 
@@ -67,6 +68,8 @@ class PatrolEnv(EnvBase):
         self.checkin_index = torch.zeros(num_envs, n, dtype=torch.long, device=self.device)
         self.targets_reached = torch.zeros(num_envs, n, dtype=torch.long, device=self.device)
         self.step_count = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+        self._transition, self._sense = ((compiled(transition), compiled(sense)) if cfg.compile
+                                         else (transition, sense))
         self._make_specs()
 
     # ------------------------------------------------------------------ specs
@@ -198,29 +201,13 @@ class PatrolEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
-        acceleration = physics.clip_to_norm(self._validated_action(tensordict), cfg.a_max)
-        if cfg.noncooperative_agents:
-            acceleration = torch.where(self.is_noncooperative.unsqueeze(-1),
-                                       self._scripted_acceleration(), acceleration)
-        distance_before = (self.position - self.target).norm(dim=-1)
-        p, v = physics.double_integrator_step(self.position, self.velocity, acceleration, cfg.dt)
-        self.position, self.velocity = physics.wall_contact(
-            p, v, cfg.arena_half_size, cfg.agent_radius
-        )
-        if cfg.v_max is not None:
-            self.velocity = physics.clip_to_norm(self.velocity, cfg.v_max)
+        scripted = self._scripted_acceleration() if cfg.noncooperative_agents else None
+        (self.position, self.velocity, acceleration, gaps, distance, checked_in, task_reward,
+         reward) = self._transition(cfg, self.position, self.velocity, self.target,
+                                    self._validated_action(tensordict), scripted,
+                                    self.is_noncooperative, self.obstacle_position,
+                                    self.obstacle_radius, self.is_checkin_agent)
         self.step_count += 1
-
-        gaps = self._gaps()
-        distance = (self.position - self.target).norm(dim=-1)
-        checked_in = self.is_checkin_agent & (distance <= cfg.d_c)
-        entity_gaps = torch.cat(gaps[:2], -1)
-        task_reward = patrol_task.patrol_reward(
-            entity_gaps, entity_gaps <= cfg.sensing_radius, checked_in, cfg.d_s,
-            cfg.reward_collision, cfg.reward_safe, cfg.reward_checkin,
-        )
-        reward = task_reward + patrol_task.progress_reward(distance_before, distance,
-                                                           cfg.reward_progress)
         self._advance_targets(distance, checked_in)
 
         out = self._observe(acceleration, gaps, task_reward)
@@ -258,29 +245,15 @@ class PatrolEnv(EnvBase):
             self.target[envs] = torch.where(keep, self.target[envs], fresh)
 
     # ------------------------------------------------------------------ observation
-    def _gaps(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        cfg = self.config
-        return (
-            physics.agent_agent_gaps(self.position, cfg.agent_radius),
-            physics.agent_obstacle_gaps(self.position, cfg.agent_radius,
-                                        self.obstacle_position, self.obstacle_radius),
-            physics.wall_gaps(self.position, cfg.agent_radius, cfg.arena_half_size),
-        )
-
     def _observe(self, acceleration: torch.Tensor,
                  gaps: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
                  task_reward: torch.Tensor | None = None) -> TensorDictBase:
         cfg = self.config
-        gap_agents, gap_obstacles, gap_walls = self._gaps() if gaps is None else gaps
-        hit_agent, hit_obstacle, hit_wall, pairs = physics.violations(
-            gap_agents, gap_obstacles, gap_walls, cfg.d_s
-        )
-        observation = patrol_task.local_observation(
-            self.position, self.velocity, self.target, self.is_checkin_agent,
-            self.obstacle_position, self.obstacle_radius, gap_agents, gap_obstacles,
-            cfg.sensing_radius,
-        )
-        min_gap = torch.cat([gap_agents, gap_obstacles, gap_walls], -1).amin(-1, keepdim=True)
+        if gaps is None:
+            gaps = arena_gaps(cfg, self.position, self.obstacle_position, self.obstacle_radius)
+        observation, min_gap, hit_agent, hit_obstacle, hit_wall, pairs = self._sense(
+            cfg, self.position, self.velocity, self.target, self.is_checkin_agent,
+            self.obstacle_position, self.obstacle_radius, gaps)
         B, n, m = self.batch_size, cfg.n_agents, cfg.n_obstacles
         agents = TensorDict(
             observation=observation,
@@ -305,3 +278,65 @@ class PatrolEnv(EnvBase):
              "violating_pairs": pairs.unsqueeze(-1)},
             batch_size=B, device=self.device,
         )
+
+
+# The step's arithmetic as pure functions (``PatrolConfig.compile`` runs them through
+# ``torch.compile``); the env above keeps the state, the sampling and the TensorDicts.
+
+def arena_gaps(cfg: PatrolConfig, position: torch.Tensor, obstacle_position: torch.Tensor,
+               obstacle_radius: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Surface gaps of every agent to the other agents, the obstacles and the walls."""
+    return (
+        physics.agent_agent_gaps(position, cfg.agent_radius),
+        physics.agent_obstacle_gaps(position, cfg.agent_radius, obstacle_position,
+                                    obstacle_radius),
+        physics.wall_gaps(position, cfg.agent_radius, cfg.arena_half_size),
+    )
+
+
+def transition(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor,
+               target: torch.Tensor, action: torch.Tensor, scripted: torch.Tensor | None,
+               is_noncooperative: torch.Tensor, obstacle_position: torch.Tensor,
+               obstacle_radius: torch.Tensor, is_checkin_agent: torch.Tensor) -> tuple:
+    """One step of the arena (eqs. 12-13) and its reward (eqs. 19-20, plus the progress
+    shaping). The actions are scaled onto the ball, the non-cooperative agents' replaced by their
+    ``scripted`` accelerations. Returns the new position and velocity, the applied acceleration,
+    the gaps, each agent's distance to its target, its check-in, the task reward and the
+    training reward."""
+    acceleration = physics.clip_to_norm(action, cfg.a_max)
+    if scripted is not None:
+        acceleration = torch.where(is_noncooperative.unsqueeze(-1), scripted, acceleration)
+    distance_before = (position - target).norm(dim=-1)
+    p, v = physics.double_integrator_step(position, velocity, acceleration, cfg.dt)
+    p, v = physics.wall_contact(p, v, cfg.arena_half_size, cfg.agent_radius)
+    if cfg.v_max is not None:
+        v = physics.clip_to_norm(v, cfg.v_max)
+    gaps = arena_gaps(cfg, p, obstacle_position, obstacle_radius)
+    distance = (p - target).norm(dim=-1)
+    checked_in = is_checkin_agent & (distance <= cfg.d_c)
+    entity_gaps = torch.cat(gaps[:2], -1)
+    task_reward = patrol_task.patrol_reward(
+        entity_gaps, entity_gaps <= cfg.sensing_radius, checked_in, cfg.d_s,
+        cfg.reward_collision, cfg.reward_safe, cfg.reward_checkin,
+    )
+    reward = task_reward + patrol_task.progress_reward(distance_before, distance,
+                                                       cfg.reward_progress)
+    return p, v, acceleration, gaps, distance, checked_in, task_reward, reward
+
+
+def sense(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor,
+          target: torch.Tensor, is_checkin_agent: torch.Tensor, obstacle_position: torch.Tensor,
+          obstacle_radius: torch.Tensor,
+          gaps: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> tuple:
+    """Each agent's local observation, its minimal gap, its violation flags by kind and the
+    number of violating pairs per env."""
+    gap_agents, gap_obstacles, gap_walls = gaps
+    hit_agent, hit_obstacle, hit_wall, pairs = physics.violations(
+        gap_agents, gap_obstacles, gap_walls, cfg.d_s
+    )
+    observation = patrol_task.local_observation(
+        position, velocity, target, is_checkin_agent, obstacle_position, obstacle_radius,
+        gap_agents, gap_obstacles, cfg.sensing_radius,
+    )
+    min_gap = torch.cat([gap_agents, gap_obstacles, gap_walls], -1).amin(-1, keepdim=True)
+    return observation, min_gap, hit_agent, hit_obstacle, hit_wall, pairs

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from safe_marl.envs.physics import other_agents
+from safe_marl.envs.physics import off_diagonal
 
 
 def patrol_reward(
@@ -107,11 +107,10 @@ def local_observation(
     """
     n = position.shape[-2]
     batch = position.shape[:-2]
-    others = other_agents(n, position.device)
     state = torch.cat([position, velocity], -1)
-    rel = state[..., others, :] - state.unsqueeze(-2)  # [*B, n, n - 1, 2d]: rel. p and v
-    seen_agents = (gap_agents.gather(-1, others.expand(*batch, n, n - 1)) <= sensing_radius
-                   ).unsqueeze(-1).to(position.dtype)
+    # [*B, n, n - 1, 2d]: relative position and velocity of every other agent
+    rel = off_diagonal(state.unsqueeze(-3) - state.unsqueeze(-2), features=1)
+    seen_agents = (off_diagonal(gap_agents) <= sensing_radius).unsqueeze(-1).to(position.dtype)
     agent_part = torch.cat([rel * seen_agents, seen_agents], -1)
 
     obs_rel = obstacle_position.unsqueeze(-3) - position.unsqueeze(-2)

@@ -50,9 +50,21 @@ def other_agents(n: int, device: torch.device | str = "cpu") -> Tensor:
     return slot + (slot >= torch.arange(n, device=device).unsqueeze(-1))
 
 
+def off_diagonal(x: Tensor, features: int = 0) -> Tensor:
+    """Entries ``[..., i, j, *F]`` with ``j != i`` of ``x`` ``[..., n, n, *F]`` (``features``
+    trailing dimensions ``F``) as ``[..., n, n - 1, *F]``, in :func:`other_agents`' order. Views
+    and one copy, no index tensor: it fuses into elementwise code under ``torch.compile``."""
+    dim = x.dim() - features - 2
+    n = x.shape[dim]
+    # row-major, the diagonal sits at every (n + 1)-th entry: drop the first, cut rows of n + 1
+    flat = x.flatten(dim, dim + 1).narrow(dim, 1, n * n - 1)
+    rows = flat.unflatten(dim, (n - 1, n + 1)).narrow(dim + 1, 0, n)
+    return rows.flatten(dim, dim + 1).unflatten(dim, (n, n - 1))
+
+
 def agent_agent_gaps(position: Tensor, radius: float) -> Tensor:
     """Surface gaps between all agent pairs, ``[*B, n, n]``, with ``+inf`` on the diagonal."""
-    gaps = torch.cdist(position, position) - 2 * radius
+    gaps = centre_distances(position, position) - 2 * radius
     eye = torch.eye(position.shape[-2], dtype=torch.bool, device=position.device)
     return gaps.masked_fill(eye, float("inf"))
 
@@ -61,8 +73,14 @@ def agent_obstacle_gaps(
     position: Tensor, radius: float, obstacle_position: Tensor, obstacle_radius: Tensor
 ) -> Tensor:
     """Surface gaps from every agent to every circular obstacle, ``[*B, n, m]``."""
-    centre = torch.cdist(position, obstacle_position)
+    centre = centre_distances(position, obstacle_position)
     return centre - radius - obstacle_radius.unsqueeze(-2)
+
+
+def centre_distances(x: Tensor, y: Tensor) -> Tensor:
+    """``||x_i - y_j||`` ``[*B, n, m]`` of ``x`` ``[*B, n, d]``, ``y`` ``[*B, m, d]``: elementwise,
+    unlike ``torch.cdist``, so it fuses under ``torch.compile``, and exactly symmetric."""
+    return (x.unsqueeze(-2) - y.unsqueeze(-3)).norm(dim=-1)
 
 
 def wall_gaps(position: Tensor, radius: float, half_size: float) -> Tensor:

@@ -34,13 +34,13 @@ always finite.
 
 from __future__ import annotations
 
-import functools
 import math
-from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
+
+from safe_marl.compiling import compiled
 
 #: feasibility tolerance on normalised rows, relative to ``1 + ||u_hat|| + a_max``
 _TOL = {torch.float64: 1e-9, torch.float32: 2e-5}
@@ -316,18 +316,6 @@ def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol_unit: float
     return rows.long(), sphere, feasible
 
 
-@functools.cache
-def _compiled(fn: Callable[..., object]) -> Callable[..., object]:
-    """``fn`` through ``torch.compile`` (``solve_safety_qp(compile=True)``)."""
-    # one graph per row count, dimension and dtype (the batch size becomes dynamic on its first
-    # change): more than dynamo's default of 8, past which it would silently run eagerly
-    torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-    # inductor splits kernels past 64 nodes (its default): the unrolled search is a few thousand
-    # elementwise nodes on [N], which then pass through memory between ~10 loops; fused into one
-    # loop every intermediate stays in registers (~10x faster at 65,536 instances)
-    return torch.compile(fn, options={"max_fusion_size": 1 << 16})
-
-
 def _slot_rows(A: Tensor, b: Tensor, sets: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """The active rows ``[slot, d, N]`` (zero on padding), right sides ``[slot, N]`` and padding
     flags of ``sets`` ``[slot, N]`` (``k`` = padding) from ``A`` ``[d, k, N]``, ``b`` ``[k, N]``."""
@@ -510,7 +498,7 @@ def solve_safety_qp(
             None if row_mask is None else row_mask.reshape(N, k_lin), radius.reshape(N)]
     # chunks bound the eager search's memory (instances times k^(d-1) sub-rows)
     step = max(1, chunk_size // max(1, k) ** (d - 1))
-    prepare, solve = (_compiled(_prepare), _compiled(_solve)) if compile else (_prepare, _solve)
+    prepare, solve = (compiled(_prepare), compiled(_solve)) if compile else (_prepare, _solve)
     parts = [solve(*prepare(*(None if x is None else x[i:i + step] for x in flat), bound),
                    u_hat.dtype, unroll=compile) for i in range(0, N, step)]
     u, sets, on_sphere, found, repair = (p[0] if len(p) == 1 else torch.cat(p, -1)

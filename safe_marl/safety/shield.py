@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import CatFrames, Compose, Transform, UnsqueezeTransform
 
+from safe_marl.compiling import compiled
 from safe_marl.envs.physics import clip_to_norm
 from safe_marl.safety.constraints import BarrierConfig, collision_rows
 from safe_marl.safety.qp import solve_safety_qp
@@ -47,7 +48,8 @@ class CBFSafetyFilter(nn.Module):
         arena_half_size: square wall ``[-L, L]^d`` or ``None`` for no walls.
         action_scale, drag: the dynamics above.
         bound: ``"norm"`` (the paper) or ``"box"``.
-        compile: run the QP through ``torch.compile`` (see :func:`solve_safety_qp`).
+        compile: build the rows and solve the QP through ``torch.compile`` (see
+            :func:`solve_safety_qp`).
     """
 
     def __init__(
@@ -101,7 +103,8 @@ class CBFSafetyFilter(nn.Module):
         position, velocity = position.to(dtype), velocity.to(dtype)
         perceived = [None if x is None else (x[..., 0, :] if x.dim() > position.dim() else x)
                      .to(dtype) for x in (neighbour_position, neighbour_velocity)]
-        A, b, mask, out_of_domain, shared = collision_rows(
+        rows = compiled(collision_rows) if self.compile else collision_rows
+        A, b, mask, out_of_domain, shared = rows(
             position, velocity, self.agent_radius, self.action_scale * self.a_max, self.barrier,
             obstacle_position, obstacle_radius, self.arena_half_size, neighbour_acceleration,
             None if noncooperative is None else noncooperative.squeeze(-1), *perceived,
