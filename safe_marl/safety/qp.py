@@ -414,10 +414,10 @@ def _prepare(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radiu
 def _solve(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.dtype,
            unroll: bool = False) -> tuple[Tensor, ...]:
     """The pass over the whole prepared batch (:func:`_prepare`), searched in ``dtype``, one
-    graph under ``solve_safety_qp(compile=True)``: the float64 solution ``[d, N]``
-    (differentiable), the search's active rows ``[d, N]`` and sphere flags, whether it found the
-    set non-empty, and which instances need the eager repair (an empty set, or a float32 active
-    set that fails the float64 certificate)."""
+    graph under ``solve_safety_qp(compile=True)``: :class:`QPSolution`'s fields flattened to
+    ``[N, d]`` and ``[N]`` (the action differentiable, in ``dtype``; relaxation 0) and which
+    instances need the eager repair (an empty set, or a float32 active set that fails the
+    float64 certificate)."""
     with torch.no_grad():
         x = [t.detach() for t in (u_c, A_c, b_c, r_c)]
         # minimal interference: a nominal action that satisfies everything is returned as is
@@ -433,7 +433,8 @@ def _solve(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.dtyp
         else:  # a float32 search can pick a wrong set among near-parallel rows
             repair = todo & ~(found & _kkt_holds(*x[:1], u.detach(), *x[1:], sets, on_sphere,
                                                  _TOL[torch.float64]))
-    return u, sets, on_sphere, found, repair
+    return (u.T.to(dtype), ~found, (sets < A_c.shape[1]).sum(0), on_sphere,
+            torch.zeros_like(u_c[0], dtype=dtype), repair)
 
 
 def solve_safety_qp(
@@ -489,49 +490,52 @@ def solve_safety_qp(
             (relax_weight > 0).all())):
         raise ValueError(f"relax_weight must be positive and shaped like b {tuple(b.shape)}, got "
                          f"{tuple(relax_weight.shape)}")
-    radius = torch.as_tensor(a_max, dtype=u_hat.dtype, device=u_hat.device).expand(batch)
-    if (radius <= 0).any():
-        raise ValueError("a_max must be > 0")
+    if isinstance(a_max, Tensor):
+        if (a_max <= 0).any():
+            raise ValueError("a_max must be > 0")
+        radius = a_max.to(u_hat).expand(batch).reshape(-1)
+    elif not a_max > 0:
+        raise ValueError(f"a_max must be > 0, got {a_max}")
+    else:
+        radius = u_hat.new_full((batch.numel(),), a_max)
     N, k_lin = batch.numel(), A.shape[-2]  # explicit shapes: reshape(-1, 0, d) is ambiguous
     k = k_lin + (2 * d if bound == "box" else 0)  # the box bound becomes rows
     flat = [u_hat.reshape(N, d), A.reshape(N, k_lin, d), b.reshape(N, k_lin),
-            None if row_mask is None else row_mask.reshape(N, k_lin), radius.reshape(N)]
+            None if row_mask is None else row_mask.reshape(N, k_lin), radius]
     # chunks bound the eager search's memory (instances times k^(d-1) sub-rows)
     step = max(1, chunk_size // max(1, k) ** (d - 1))
     prepare, solve = (compiled(_prepare), compiled(_solve)) if compile else (_prepare, _solve)
-    parts = [solve(*prepare(*(None if x is None else x[i:i + step] for x in flat), bound),
-                   u_hat.dtype, unroll=compile) for i in range(0, N, step)]
-    u, sets, on_sphere, found, repair = (p[0] if len(p) == 1 else torch.cat(p, -1)
-                                         for p in zip(*parts, strict=True))
-    relax = u.new_zeros(N).detach()
+    chunks = [flat] if N <= step else [[None if x is None else x[i:i + step] for x in flat]
+                                       for i in range(0, N, step)]
+    parts = [solve(*prepare(*chunk, bound), u_hat.dtype, unroll=compile) for chunk in chunks]
+    action, infeasible, active_rows, norm_active, relaxation, repair = (
+        p[0] if len(p) == 1 else torch.cat(p) for p in zip(*parts, strict=True))
     fix = repair.nonzero().squeeze(-1)
     if len(fix):  # few instances, a count new at every call: eager, not one more compile
         # searched again in float64, and the empty ones relaxed first (least violation)
         u_f, A_f, b_f, r_f = _prepare(*(None if x is None else x[fix] for x in flat), bound)
         with torch.no_grad():
             x = [t.detach() for t in (u_f, A_f, b_f, r_f)]
-            sets, on_sphere, found = sets.clone(), on_sphere.clone(), found.clone()
-            sets[:, fix], on_sphere[fix], found[fix] = _search(*x, _TOL[torch.float64])
+            sets, on_sphere, found = _search(*x, _TOL[torch.float64])
             weight = (b_f.new_ones(len(fix), k_lin) if relax_weight is None
                       else relax_weight.detach().to(b_f.dtype).reshape(N, k_lin)[fix])
             lin = torch.cat([weight, weight.new_zeros(len(fix), k - k_lin)], -1).T  # 0 on box
-            bad = (~found[fix]).nonzero().squeeze(-1)
+            bad = (~found).nonzero().squeeze(-1)
             # finer tolerance: the relaxed set is a sliver, its projection ill-conditioned
             fine = _TOL[torch.float64] * 1e-3
-            relax_f = torch.zeros_like(r_f)
+            relax = torch.zeros_like(r_f)
             for chunk in bad.split(max(1, step // _SECTIONS)):  # sections multiply the memory
-                relax_f[chunk] = _least_violation(A_f[..., chunk], b_f[..., chunk], r_f[chunk],
-                                                  lin[:, chunk], fine)
+                relax[chunk] = _least_violation(A_f[..., chunk], b_f[..., chunk], r_f[chunk],
+                                                lin[:, chunk], fine)
             if len(bad):
-                sets[:, fix[bad]], on_sphere[fix[bad]], _ = _search(
-                    x[0][:, bad], x[1][..., bad], (x[2] + relax_f * lin)[:, bad], x[3][bad], fine)
-            relax[fix] = relax_f
-        u = u.index_copy(1, fix, _closed_form(u_f, A_f, b_f + relax_f * lin, r_f, sets[:, fix],
-                                              on_sphere[fix]))
-    return QPSolution(
-        action=u.T.reshape(*batch, d).to(u_hat.dtype),
-        infeasible=(~found).reshape(batch),
-        active_rows=(sets < k).sum(0).reshape(batch),
-        norm_active=on_sphere.reshape(batch),
-        relaxation=relax.reshape(batch).to(u_hat.dtype),
-    )
+                sets[:, bad], on_sphere[bad], _ = _search(
+                    x[0][:, bad], x[1][..., bad], (x[2] + relax * lin)[:, bad], x[3][bad], fine)
+        u_f = _closed_form(u_f, A_f, b_f + relax * lin, r_f, sets, on_sphere)
+        action = action.index_copy(0, fix, u_f.T.to(u_hat.dtype))
+        infeasible = infeasible.index_copy(0, fix, ~found)
+        active_rows = active_rows.index_copy(0, fix, (sets < k).sum(0))
+        norm_active = norm_active.index_copy(0, fix, on_sphere)
+        relaxation = relaxation.index_copy(0, fix, relax.to(u_hat.dtype))
+    return QPSolution(action.reshape(*batch, d), infeasible.reshape(batch),
+                      active_rows.reshape(batch), norm_active.reshape(batch),
+                      relaxation.reshape(batch))
