@@ -47,11 +47,15 @@ from safe_marl.safety.reference import solve_reference
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
 
-def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 1) -> float:
+def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 1,
+                   min_total: float = 0.25, max_repeats: int = 200) -> float:
+    """Median wall time of ``fn`` over at least ``repeats`` calls, more for fast calls (until
+    ``min_total`` seconds, at most ``max_repeats``): a median of 5 sub-millisecond calls moves by
+    2x on this noisy machine."""
     for _ in range(warmup):
         fn()
-    times = []
-    for _ in range(repeats):
+    times: list[float] = []
+    while len(times) < repeats or (sum(times) < min_total and len(times) < max_repeats):
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
@@ -132,8 +136,8 @@ def bench_shield(batches: list[int], row_counts: list[int], dtypes: list[torch.d
 
     Per bound and row count: the references solve ``reference_n`` float64 instances one at a
     time (their rate), and give the max error of ours and of qpth on those instances; then our
-    solver (eager and ``compile=True``, forward and forward+backward) and qpth (box only: it has
-    no cone; up to ``qpth_max_batch``) run on each batch size."""
+    solver (eager and, in float32, ``compile=True``, forward and forward+backward) and qpth (box
+    only: it has no cone; up to ``qpth_max_batch``) run on each batch size."""
     out, qpth = [], _qpth()
     for bound in ("norm", "box"):
         solvers = ("clarabel",) if bound == "norm" else ("daqp", "quadprog", "clarabel")
@@ -155,7 +159,9 @@ def bench_shield(batches: list[int], row_counts: list[int], dtypes: list[torch.d
             for batch in batches:
                 for dtype in dtypes:
                     inst = random_instances(batch, rows, dtype)
-                    for compile in compiles:
+                    # compiled in float32 only, the dtype it is built for: each compiled variant
+                    # (dtype, bound, rows, gradients, static then dynamic batch) costs ~45 s
+                    for compile in [c for c in compiles if not c or dtype == torch.float32]:
                         for backward in (False, True):
                             sec = median_seconds(_ours(inst, bound, compile, backward), repeats)
                             out.append(dict(common, solver="ours", batch=batch,
@@ -387,6 +393,8 @@ def main(argv: list[str] | None = None) -> dict:
                         help="keep the other parts of an existing --out file")
     parser.add_argument("--out", default="outputs/bench/bench.json")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--rows", type=int, nargs="+", default=None,
+                        help="shield: row counts (default 4 8 16; --quick: 8)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     quick = args.quick
@@ -399,7 +407,7 @@ def main(argv: list[str] | None = None) -> dict:
     runs = {
         "shield": lambda: bench_shield(
             batches=[256, 4096] if quick else [256, 4096, 65536],
-            row_counts=[8] if quick else [4, 8, 16],
+            row_counts=args.rows or ([8] if quick else [4, 8, 16]),
             dtypes=[torch.float32] if quick else [torch.float32, torch.float64],
             compiles=[False] if quick else [False, True], repeats=repeats,
             reference_n=100 if quick else 1000, qpth_max_batch=256 if quick else 4096),

@@ -576,11 +576,14 @@ def test_no_rows() -> None:
         torch.testing.assert_close(box, torch.full_like(u, 2.0))
 
 
-def test_compiled_solver_matches_eager() -> None:
+@pytest.mark.parametrize("rows", [8, 16])
+def test_compiled_solver_matches_eager(rows: int) -> None:
     """``compile=True`` runs the same search, closed form and certificate through
     ``torch.compile``: same active sets and flags, actions equal to float32 round-off, gradients
-    equal (d = 2, 16 rows; the float64 re-search and the fallback stay eager)."""
+    equal (d = 2; 8 rows: the unrolled plane search, 16: the batched one; the float64 re-search
+    and the fallback stay eager)."""
     inst = [torch.as_tensor(x, dtype=F32) for x in make_instances("many", "norm", 2, 2_000, seed=7)]
+    inst[1], inst[2] = inst[1][:, :rows], inst[2][:, :rows]
     solutions, grads = [], []
     for compile in (False, True):
         u, A, b = (x.clone().requires_grad_() for x in inst[:3])

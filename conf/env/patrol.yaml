@@ -10,3 +10,5 @@ d_c: 0.05
 # (30 per step at speed 1 against ~200 from eqs. 19-20). Eq. 20's bonus alone, only within
 # d_c = 0.05, left check-ins at ~0.01 per episode after 5,000 episodes; 0 restores the paper.
 reward_progress: 300.0
+# true: torch.compile the step's arithmetic (2x faster at 4,096 envs; a ~20 s compile first).
+compile: false

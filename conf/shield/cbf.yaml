@@ -3,7 +3,7 @@ enabled: true
 bound: norm
 learn_from: safe          # Algorithm 1: the critic learns from the applied (safe) action
 differentiable: false     # true: the actor loss differentiates through the safety layer
-compile: false            # true: torch.compile the QP search (faster on large batches)
+compile: false            # true: torch.compile the barrier rows and the QP (faster at every batch)
 noncooperative_barrier: true  # false: treat the env's non-cooperative agents as cooperative
 sensing_delay: 0          # steps by which agents perceive each other late
 barrier:

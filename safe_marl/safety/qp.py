@@ -46,6 +46,11 @@ from safe_marl.compiling import compiled
 _TOL = {torch.float64: 1e-9, torch.float32: 2e-5}
 #: Gram determinant below which a row subset counts as linearly dependent
 _MIN_DET = {torch.float64: 1e-12, torch.float32: 1e-7}
+#: most rows (with the box's) whose plane search ``compile=True`` unrolls. Measured at 65,536
+#: instances, float32 (compile, call): 8 rows ~45 s, ~27 ms; 12 rows (8 and the box) ~110 s,
+#: ~126 ms against ~390 ms batched; 16 rows ~155 s, ~320 ms: past 12 the kernel no longer fuses
+#: into one loop and gcc's time grows with its size
+_UNROLL_ROWS = 12
 
 
 class QPSolution(NamedTuple):
@@ -461,11 +466,12 @@ def solve_safety_qp(
         bound: ``"norm"`` for ``||u||_2 <= a_max`` (the paper) or ``"box"`` for
             ``|u_i| <= a_max``.
         chunk_size: bounds the search's memory (instances times ``k^(d-1)``), not results.
-        compile: run the pass over the batch (preparation, search, closed form and float32
-            certificate) as one ``torch.compile`` graph (inductor fuses its elementwise
-            operations into a few loops, which also removes most per-operation dispatch: faster
-            at every batch size; one compile of ~20-60 s per row count, dimension, dtype and
-            bound; needs a C++ compiler on CPU). The rare repaired instances stay eager.
+        compile: run the pass over the batch as two ``torch.compile`` graphs, the preparation
+            and then the screening, search, closed form and float32 certificate (inductor fuses
+            their elementwise operations into a few loops, which also removes most
+            per-operation dispatch: faster at every batch size; one compile of ~20-60 s per row
+            count, dimension, dtype and bound; needs a C++ compiler on CPU). The rare repaired
+            instances stay eager.
         relax_weight: ``[*B, k]`` positive weights of the least-violation fallback (default 1):
             an infeasible instance relaxes normalised row ``i`` by ``t w_i`` with the smallest
             feasible ``t``, so rows with small weights give way last.
@@ -507,7 +513,8 @@ def solve_safety_qp(
     prepare, solve = (compiled(_prepare), compiled(_solve)) if compile else (_prepare, _solve)
     chunks = [flat] if N <= step else [[None if x is None else x[i:i + step] for x in flat]
                                        for i in range(0, N, step)]
-    parts = [solve(*prepare(*chunk, bound), u_hat.dtype, unroll=compile) for chunk in chunks]
+    unroll = compile and k <= _UNROLL_ROWS
+    parts = [solve(*prepare(*chunk, bound), u_hat.dtype, unroll=unroll) for chunk in chunks]
     action, infeasible, active_rows, norm_active, relaxation, repair = (
         p[0] if len(p) == 1 else torch.cat(p) for p in zip(*parts, strict=True))
     fix = repair.nonzero().squeeze(-1)
