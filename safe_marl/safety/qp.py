@@ -436,7 +436,7 @@ def _solve(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.dtyp
         if dtype == torch.float64:
             repair = ~found
         else:  # a float32 search can pick a wrong set among near-parallel rows
-            repair = todo & ~(found & _kkt_holds(*x[:1], u.detach(), *x[1:], sets, on_sphere,
+            repair = todo & ~(found & _kkt_holds(x[0], u.detach(), *x[1:], sets, on_sphere,
                                                  _TOL[torch.float64]))
     return (u.T.to(dtype), ~found, (sets < A_c.shape[1]).sum(0), on_sphere,
             torch.zeros_like(u_c[0], dtype=dtype), repair)
