@@ -80,17 +80,20 @@ def test_noncooperative_rows_use_the_robust_barrier_and_mask_the_pursuer():
     v = torch.tensor([[[0.2, 0.0], [-0.3, 0.1], [0.4, -0.2]]])
     cfg = BarrierConfig(noncooperative_a_max=0.3)
     flag = torch.tensor([[False, False, True]])
-    A, b, mask, _, shared = collision_rows(p, v, 0.05, 1.0, cfg, noncooperative=flag)
-    A0, b0, _, _, _ = collision_rows(p, v, 0.05, 1.0, cfg)
+    A, b, weight, _ = collision_rows(p, v, 0.05, 1.0, cfg, noncooperative=flag)
+    A0, b0, _, _ = collision_rows(p, v, 0.05, 1.0, cfg)
     D = torch.tensor(2 * 0.05 + cfg.d_s + cfg.margin)
-    _, expected, _, _ = noncooperative_barrier(p[0, 0] - p[0, 2], v[0, 0] - v[0, 2], D,
+    _, expected, _, _ = noncooperative_barrier(p[0, 0] - p[0, 2], v[0, 0] - v[0, 2], D,  # [d]
                                                torch.tensor(0.5), 0.3, cfg.gamma, cfg.barrier)
     torch.testing.assert_close(b[0, 0, 1], expected)  # agent 0's row against agent 2
     torch.testing.assert_close(b[0, 0, 0], b0[0, 0, 0])  # against agent 1: cooperative split
     assert b[0, 0, 1] < b0[0, 0, 1]  # the robust row is stricter
-    assert not mask[0, 2].any() and mask[0, :2, :2].all()
-    # only rows against cooperative neighbours share responsibility (the fallback relaxes them)
-    assert shared[0, 0].tolist() == [True, False] and shared[0, 1].tolist() == [True, False]
+    # the pursuer runs no shield: its rows are 0 a <= 1; the others' rows are real
+    assert A[0, 2].eq(0).all() and b[0, 2].eq(1).all() and (A[0, :2, :2] != 0).any(-1).all()
+    # only rows against cooperative neighbours share responsibility: the fallback relaxes the
+    # others by fallback_weight
+    expected_weight = torch.tensor([1.0, cfg.fallback_weight])
+    assert torch.equal(weight[0, 0], expected_weight) and torch.equal(weight[0, 1], expected_weight)
 
 
 def test_delayed_states_keep_frames_and_the_shield_reads_the_oldest():

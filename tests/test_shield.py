@@ -38,10 +38,12 @@ def test_pair_row_is_the_barrier_derivative(barrier):
     da = torch.randn(500, 2, generator=g, dtype=torch.float64)
     D, A = torch.tensor(0.3, dtype=torch.float64), torch.tensor(2.0, dtype=torch.float64)
     gamma = 0.7
-    row, rhs, h, ok = pair_barrier(dp, dv, D, A, gamma, barrier)
+    # the barrier functions take component-first vectors [d, ...]
+    row, rhs, h, ok = pair_barrier(dp.T, dv.T, D, A, gamma, barrier)
+    row = row.T
     assert ok.all()
     eps = 1e-6  # central difference of h along p' = v, v' = a
-    h_of = lambda p, v: pair_barrier(p, v, D, A, gamma, barrier)[2]  # noqa: E731
+    h_of = lambda p, v: pair_barrier(p.T, v.T, D, A, gamma, barrier)[2]  # noqa: E731
     h_dot = (h_of(dp + eps * dv, dv + eps * da) - h_of(dp - eps * dv, dv - eps * da)) / (2 * eps)
     alpha = gamma * h**3 if barrier == "inverse" else gamma * h
     n = dp.norm(dim=-1)
@@ -58,10 +60,11 @@ def test_noncooperative_row_holds_for_every_admissible_other_acceleration():
     dv, a_a = torch.randn(400, 2, **f64) * 0.3, torch.randn(400, 2, **f64)
     D, braking, A_b, gamma = torch.tensor(0.3, dtype=torch.float64), torch.tensor(
         1.0, dtype=torch.float64), 0.4, 0.7
-    row, rhs, h, ok = noncooperative_barrier(dp, dv, D, braking, A_b, gamma, "inverse")
+    row, rhs, h, ok = noncooperative_barrier(dp.T, dv.T, D, braking, A_b, gamma, "inverse")
+    row = row.T
     assert ok.all()
     n = dp.norm(dim=-1, keepdim=True)
-    h_of = lambda p, v: noncooperative_barrier(p, v, D, braking, A_b, gamma, "inverse")[2]  # noqa: E731
+    h_of = lambda p, v: noncooperative_barrier(p.T, v.T, D, braking, A_b, gamma, "inverse")[2]  # noqa: E731
     direction = torch.randn(400, 2, **f64)
     random_b = A_b * torch.rand(400, 1, **f64) * direction / direction.norm(dim=-1, keepdim=True)
     for a_b, tight in ((random_b, False), (A_b * dp / n, True)):
@@ -78,21 +81,22 @@ def test_noncooperative_row_holds_for_every_admissible_other_acceleration():
     assert (h >= 0).sum() > 100
     assert ((row * full_brake).sum(-1)[h >= 0] <= rhs[h >= 0] + 1e-9).all()
     with pytest.raises(ValueError, match="braking capacity"):
-        noncooperative_barrier(dp, dv, D, braking, 1.0, gamma, "inverse")
+        noncooperative_barrier(dp.T, dv.T, D, braking, 1.0, gamma, "inverse")
 
 
 def test_wall_row_is_the_barrier_derivative():
     g = torch.Generator().manual_seed(1)
-    normal = torch.tensor([1.0, 0.0], dtype=torch.float64)
+    normal = torch.tensor([1.0, 0.0], dtype=torch.float64).unsqueeze(-1)  # [d, 1]
     p = torch.rand(300, 2, generator=g, dtype=torch.float64) * 0.5
     v = torch.randn(300, 2, generator=g, dtype=torch.float64) * 0.3
     a = torch.randn(300, 2, generator=g, dtype=torch.float64)
     amax, d_s, gamma, L = torch.tensor(1.0, dtype=torch.float64), 0.05, 2.0, 1.0
 
     def h_of(p, v):
-        return wall_barrier(normal, L - p[..., 0], v, amax, d_s, gamma, "inverse")[2]
+        return wall_barrier(normal, L - p[..., 0], v.T, amax, d_s, gamma, "inverse")[2]
 
-    row, rhs, h, ok = wall_barrier(normal, L - p[..., 0], v, amax, d_s, gamma, "inverse")
+    row, rhs, h, ok = wall_barrier(normal, L - p[..., 0], v.T, amax, d_s, gamma, "inverse")
+    row = row.T
     eps = 1e-6
     h_dot = (h_of(p + eps * v, v + eps * a) - h_of(p - eps * v, v - eps * a)) / (2 * eps)
     torch.testing.assert_close(rhs - (row * a).sum(-1), h_dot + gamma * h**3, atol=1e-6,
@@ -103,7 +107,7 @@ def test_out_of_domain_commands_full_separation_without_nan():
     # two agents overlapping the required distance: rows demand a_max straight apart
     p = torch.tensor([[[0.0, 0.0], [0.1, 0.0]]])
     v = torch.tensor([[[0.5, 0.0], [-0.5, 0.0]]])
-    A, b, mask, ood, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig())
+    A, b, _, ood = collision_rows(p, v, 0.05, 1.0, BarrierConfig())
     assert ood.all() and torch.isfinite(A).all() and torch.isfinite(b).all()
     safe = CBFSafetyFilter(0.05, 1.0)(torch.zeros(1, 2, 2), p, v)
     torch.testing.assert_close(safe[0], torch.tensor([[[-1.0, 0.0], [1.0, 0.0]]]), atol=1e-4,
@@ -129,13 +133,14 @@ def test_split_and_observed_cooperation_agree_when_the_neighbour_brakes_its_shar
 def test_sensing_radius_masks_rows_and_k_nearest_keeps_k():
     p = torch.tensor([[[0.0, 0.0], [0.5, 0.0], [-0.9, 0.0]]])
     v = torch.zeros_like(p)
-    _, _, mask, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(sensing_radius=0.5))
-    # agent 0 sees agent 1 (gap 0.4) but not agent 2 (gap 0.8); no walls given
-    assert mask[0, 0].tolist() == [True, False]
+    A, b, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(sensing_radius=0.5))
+    # agent 0 sees agent 1 (gap 0.4) but not agent 2 (gap 0.8), whose row is 0 a <= 1
+    assert (A[0, 0, 0] != 0).any() and b[0, 0, 0] != 1
+    assert A[0, 0, 1].eq(0).all() and b[0, 0, 1] == 1
     # k nearest: only their rows are kept (gathered), so the row count is k, not n - 1
-    A_all, b_all, _, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig())
-    A, b, mask, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(k_nearest=1))
-    assert A.shape == (1, 3, 1, 2) and mask.all()
+    A_all, b_all, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig())
+    A, b, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(k_nearest=1))
+    assert A.shape == (1, 3, 1, 2) and (A != 0).any(-1).all()
     # every agent's nearest is the first of its others: agent 1 for 0, agent 0 for 1 and 2
     torch.testing.assert_close(A[..., 0, :], A_all[..., 0, :])
     torch.testing.assert_close(b[..., 0], b_all[..., 0])

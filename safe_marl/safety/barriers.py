@@ -11,13 +11,16 @@ which is linear in the relative acceleration ``a_a - a_b`` (eqs. 16, 21):
     -dp.(a_a - a_b) <= alpha(h) n + ||dv||^2 - (dp.dv)^2 / n^2 + A_br dp.dv / sqrt(2 A_br (n - D))
 
 with ``alpha(h) = Gamma h^3`` (the paper's inverse barrier) or ``gamma h`` (linear class-K).
-Pure tensor functions, batched over any leading shape.
+Pure tensor functions on component-first vectors ``[d, ...]`` (:mod:`~safe_marl.safety.components`),
+batched over any trailing shape.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
+
+from safe_marl.safety.components import dot, norm
 
 #: minimal ``n - D`` (and wall ``g - d_s``) treated as inside the barrier's domain
 DOMAIN_EPS = 1e-6
@@ -35,7 +38,7 @@ def class_k(h: Tensor, gamma: float, barrier: str) -> Tensor:
 def pair_barrier(
     dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, gamma: float, barrier: str
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Pairwise barrier (eqs. 15-21) for relative state ``dp, dv`` ``[..., d]``.
+    """Pairwise barrier (eqs. 15-21) for relative state ``dp, dv`` ``[d, ...]``.
 
     Args:
         distance: ``D`` ``[...]``, required centre distance (radii + ``d_s`` + margin).
@@ -47,15 +50,15 @@ def pair_barrier(
         ``row = -dp``, the barrier value ``h``, and whether ``n - D > DOMAIN_EPS`` (outside the
         domain the square root is undefined; ``rhs`` and ``h`` are then finite placeholders).
     """
-    n = dp.norm(dim=-1)
+    n = norm(dp)
     slack = n - distance
     in_domain = slack > DOMAIN_EPS
     safe_slack = torch.where(in_domain, slack, torch.ones_like(slack))
     safe_n = torch.where(in_domain, n, torch.ones_like(n))
     root = (2 * braking * safe_slack).sqrt()
-    pv = (dp * dv).sum(-1)
+    pv = dot(dp, dv)
     h = pv / safe_n + root
-    rhs = (class_k(h, gamma, barrier) * safe_n + dv.square().sum(-1) - (pv / safe_n) ** 2
+    rhs = (class_k(h, gamma, barrier) * safe_n + dot(dv, dv) - (pv / safe_n) ** 2
            + braking * pv / root)
     return -dp, rhs, h, in_domain
 
@@ -93,14 +96,14 @@ def noncooperative_barrier(
         raise ValueError(f"noncooperative barrier needs braking capacity > the other's "
                          f"acceleration bound {other_a_max}; got braking {braking}")
     row, rhs, h, in_domain = pair_barrier(dp, dv, distance, capacity, gamma, barrier)
-    return row, rhs - other_a_max * dp.norm(dim=-1), h, in_domain
+    return row, rhs - other_a_max * norm(dp), h, in_domain
 
 
 def wall_barrier(
     normal: Tensor, gap: Tensor, velocity: Tensor, a_max: Tensor, d_s: float, gamma: float,
     barrier: str,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Barrier of a flat wall with outward unit ``normal`` ``[..., d]`` and surface ``gap``.
+    """Barrier of a flat wall with outward unit ``normal`` ``[d, ...]`` and surface ``gap``.
 
     ``h = -w.v + sqrt(2 a_max (g - d_s))`` gives ``w.a <= alpha(h) - a_max w.v / sqrt(...)``
     (the obstacle barrier of eq. 18 with a plane instead of a disc).
@@ -110,7 +113,7 @@ def wall_barrier(
     slack = gap - d_s
     in_domain = slack > DOMAIN_EPS
     root = (2 * a_max * torch.where(in_domain, slack, torch.ones_like(slack))).sqrt()
-    wv = (normal * velocity).sum(-1)
+    wv = dot(normal, velocity)
     h = -wv + root
     rhs = class_k(h, gamma, barrier) - a_max * wv / root
-    return torch.broadcast_to(normal, (*wv.shape, normal.shape[-1])), rhs, h, in_domain
+    return torch.broadcast_to(normal, (len(normal), *wv.shape)), rhs, h, in_domain

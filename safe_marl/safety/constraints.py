@@ -3,7 +3,13 @@
 Each agent gets, from *local* information only (entities within ``sensing_radius``, optionally
 only the ``k_nearest``), one row per neighbour agent (cooperative CBF, eq. 16), per obstacle
 (non-cooperative CBF, eq. 21) and per wall. The rows of all agents are stacked as
-``A [*B, n, K, d]``, ``b [*B, n, K]`` with a validity mask, ready for the batched QP.
+``A [*B, n, K, d]``, ``b [*B, n, K]``, ready for the batched QP; a row an agent does not see is
+the always-true ``0 a <= 1`` (no separate mask: compiled, bool tensors in memory cost ~40x their
+float equivalent, see :mod:`~safe_marl.safety.components`).
+
+They are built component-first, ``A [d, K, n, *B]`` (:func:`component_rows`, the layout of
+:mod:`~safe_marl.safety.components`): compiled, the ``[*B, n, K, d]`` version ran as ~20 loops
+whose innermost dimensions held 2 to 8 elements (scalar code, 3.2 ms for 4,096 two-agent envs).
 """
 
 from __future__ import annotations
@@ -13,8 +19,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from safe_marl.envs.physics import other_agents
+from safe_marl.envs.physics import off_diagonal
 from safe_marl.safety.barriers import noncooperative_barrier, pair_barrier, wall_barrier
+from safe_marl.safety.components import from_components, norm, to_components
 
 
 @dataclass
@@ -36,7 +43,7 @@ class BarrierConfig:
             of the pair constraint (Wang, Ames, Egerstedt 2017), or ``"observed"``, the paper's
             alternative that moves the neighbour's observed acceleration to the right side.
         sensing_radius: neighbours (agents, obstacles, walls) farther than this surface gap are
-            not seen: their rows are masked.
+            not seen: their rows become ``0 a <= 1``.
         k_nearest: if set, keep only the ``k`` nearest visible agents and obstacles.
         noncooperative_a_max: acceleration bound assumed for neighbours flagged
             non-cooperative (:func:`~safe_marl.safety.barriers.noncooperative_barrier`); must
@@ -113,7 +120,7 @@ def collision_rows(
     noncooperative: Tensor | None = None,
     neighbour_position: Tensor | None = None,
     neighbour_velocity: Tensor | None = None,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Every agent's barrier rows on its own acceleration ``a_i``.
 
     Args:
@@ -121,33 +128,85 @@ def collision_rows(
         neighbour_position, neighbour_velocity: ``[*B, n, d]`` the agents' states as the others
             perceive them (e.g. delayed); default: ``position``, ``velocity``.
         noncooperative: ``[*B, n]`` bool, agents that do not run the shield: their neighbours
-            use the non-cooperative barrier against them, and their own rows are masked.
+            use the non-cooperative barrier against them, and their own rows are ``0 a <= 1``.
         obstacle_position, obstacle_radius: ``[*B, m, d]``, ``[*B, m]`` static discs, optional.
         arena_half_size: square wall ``[-L, L]^d``, optional.
         neighbour_acceleration: ``[*B, n, d]`` observed accelerations, for
             ``cooperation="observed"``.
 
     Returns:
-        ``(A, b, mask, out_of_domain, shared)`` with ``A [*B, n, K, d]``, ``b`` and ``mask``
-        ``[*B, n, K]`` (rows ordered: other agents, obstacles, walls; with ``k_nearest`` the
-        ``k`` nearest agents and obstacles, nearest first, then walls) and ``out_of_domain``
-        ``[*B, n]``: some seen entity is already closer than the barrier's domain allows; its row
-        then demands full acceleration away from it (``row . a <= -a_max`` along the separating
-        direction); ``shared`` ``[*B, n, K]``: the row is against a cooperative neighbour.
+        ``(A, b, weight, out_of_domain)`` with ``A [*B, n, K, d]`` and ``b`` ``[*B, n, K]``
+        (rows ordered: other agents, obstacles, walls; with ``k_nearest`` the ``k`` nearest
+        agents and obstacles, nearest first, then walls; rows not seen are ``0 a <= 1``),
+        ``weight`` ``[*B, n, K]`` each row's relaxation weight in the least-violation fallback
+        (1 against a cooperative neighbour, who relaxes the other half, else
+        ``fallback_weight``) and ``out_of_domain`` ``[*B, n]``: some seen entity is already
+        closer than the barrier's domain allows; its row then demands full acceleration away
+        from it (``row . a <= -a_max`` along the separating direction).
     """
-    *batch, n, d = position.shape
+    def vectors(x: Tensor | None) -> Tensor | None:
+        return None if x is None else to_components(x, 2)
+
+    A, b, weight, out_of_domain = component_rows(
+        vectors(position), vectors(velocity), agent_radius, a_max, config,
+        vectors(obstacle_position),
+        None if obstacle_radius is None else to_components(obstacle_radius, 1),
+        arena_half_size, vectors(neighbour_acceleration),
+        None if noncooperative is None else to_components(noncooperative, 1),
+        vectors(neighbour_position), vectors(neighbour_velocity))
+    return (from_components(A, 3), from_components(b, 2), from_components(weight, 2),
+            from_components(out_of_domain, 1))
+
+
+def _neighbour_slots(x: Tensor) -> Tensor:
+    """``x`` ``[c, n, *B]`` of every agent's neighbours: ``[c, n - 1, n, *B]``, slot ``s`` of agent
+    ``i`` holding agent ``s`` if ``s < i`` else ``s + 1`` (``physics.other_agents``' order)."""
+    c, n, *batch = x.shape
+    return off_diagonal(x.unsqueeze(1).expand(c, n, n, *batch), len(batch)).movedim(2, 1)
+
+
+def _as_qp_rows(row: Tensor, b: Tensor, in_domain: Tensor, seen: Tensor, a_max: Tensor
+                ) -> tuple[Tensor, Tensor, Tensor]:
+    """A group's rows ``[d, k, ...]``, ``[k, ...]`` as the QP reads them: outside the barrier's
+    domain the row demands full acceleration away from the entity; an unseen row is ``0 a <= 1``.
+    Also whether a seen row is out of its domain, as a float ``[...]`` (a max over the group)."""
+    row = torch.where(in_domain, row, row / norm(row).clamp_min(1e-12))
+    b = torch.where(in_domain, b, -a_max)
+    out = torch.where(seen & ~in_domain, 1.0, 0.0).amax(0)
+    return torch.where(seen, row, 0), torch.where(seen, b, 1), out
+
+
+def component_rows(
+    position: Tensor,
+    velocity: Tensor,
+    agent_radius: float,
+    a_max: float,
+    config: BarrierConfig,
+    obstacle_position: Tensor | None = None,
+    obstacle_radius: Tensor | None = None,
+    arena_half_size: float | None = None,
+    neighbour_acceleration: Tensor | None = None,
+    noncooperative: Tensor | None = None,
+    neighbour_position: Tensor | None = None,
+    neighbour_velocity: Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`collision_rows` component-first: agent vectors ``[d, n, *B]``, obstacles
+    ``[d, m, *B]`` and radii ``[m, *B]``, flags ``[n, *B]``; returns ``A`` ``[d, K, n, *B]``,
+    ``b`` and ``weight`` ``[K, n, *B]`` and ``out_of_domain`` ``[n, *B]``."""
+    d, n, *batch = position.shape
     cfg = config
     full = torch.tensor(a_max, dtype=position.dtype, device=position.device)
     braking = cfg.braking_fraction * full
-    rows, rhs, seen, domain, gaps, shared = [], [], [], [], [], []
+    # agents that do not run the shield see nothing: their rows are all 0 a <= 1
+    runs = True if noncooperative is None else ~noncooperative
+    rows, rhs, weights, gaps, out = [], [], [], [], position.new_zeros(n, *batch)
 
     if n > 1:
-        others = other_agents(n, position.device)  # [n, n - 1]: row i, its neighbours
         p_nb = position if neighbour_position is None else neighbour_position
         v_nb = velocity if neighbour_velocity is None else neighbour_velocity
         p_nb = p_nb + cfg.neighbour_lag * v_nb  # constant-velocity prediction over the lag
-        dp = position.unsqueeze(-2) - p_nb[..., others, :]  # [*B, n, n - 1, d]
-        dv = velocity.unsqueeze(-2) - v_nb[..., others, :]
+        dp = position.unsqueeze(1) - _neighbour_slots(p_nb)  # [d, n - 1, n, *B]
+        dv = velocity.unsqueeze(1) - _neighbour_slots(v_nb)
         distance = full.new_tensor(2 * agent_radius + cfg.d_s + cfg.margin + cfg.neighbour_margin)
         row, b, _, ok = pair_barrier(dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier)
         if cfg.cooperation == "split":
@@ -155,59 +214,52 @@ def collision_rows(
         else:
             if neighbour_acceleration is None:
                 raise ValueError("cooperation='observed' needs neighbour_acceleration")
-            b = b + (row * neighbour_acceleration[..., others, :]).sum(-1)
+            b = b + (row * _neighbour_slots(neighbour_acceleration)).sum(0)
+        weight = torch.ones_like(b)
         if noncooperative is not None and bool(noncooperative.any()):
             _, b_nc, _, ok_nc = noncooperative_barrier(dp, dv, distance, braking,
                                                        cfg.noncooperative_a_max, cfg.gamma,
                                                        cfg.barrier)
-            other_nc = noncooperative[..., others]
+            other_nc = _neighbour_slots(noncooperative.unsqueeze(0))[0]
             b, ok = torch.where(other_nc, b_nc, b), torch.where(other_nc, ok_nc, ok)
-            shared.append(~other_nc)
-        else:
-            shared.append(torch.ones_like(ok))
-        rows.append(row), rhs.append(b), domain.append(ok)
-        gaps.append(dp.norm(dim=-1) - 2 * agent_radius)
+            weight = torch.where(other_nc, cfg.fallback_weight, weight)
+        gap = norm(dp) - 2 * agent_radius
+        row, b, group_out = _as_qp_rows(row, b, ok, (gap <= cfg.sensing_radius) & runs, full)
+        rows.append(row), rhs.append(b), weights.append(weight), gaps.append(gap)
+        out = torch.maximum(out, group_out)
 
-    if obstacle_position is not None and obstacle_position.shape[-2] > 0:
-        dp = position.unsqueeze(-2) - obstacle_position.unsqueeze(-3)
-        radius = obstacle_radius.unsqueeze(-2)
-        dv = velocity.unsqueeze(-2).expand_as(dp)
+    if obstacle_position is not None and obstacle_position.shape[1] > 0:
+        dp = position.unsqueeze(1) - obstacle_position.unsqueeze(2)  # [d, m, n, *B]
+        radius = obstacle_radius.unsqueeze(1)
+        dv = velocity.unsqueeze(1).expand_as(dp)
         row, b, _, ok = pair_barrier(dp, dv, agent_radius + radius + cfg.d_s + cfg.margin,
                                      braking, cfg.gamma, cfg.barrier)
-        rows.append(row), rhs.append(b), domain.append(ok), shared.append(torch.zeros_like(ok))
-        gaps.append(dp.norm(dim=-1) - agent_radius - radius)
+        gap = norm(dp) - agent_radius - radius
+        row, b, group_out = _as_qp_rows(row, b, ok, (gap <= cfg.sensing_radius) & runs, full)
+        rows.append(row), rhs.append(b), gaps.append(gap)
+        weights.append(torch.full_like(b, cfg.fallback_weight))
+        out = torch.maximum(out, group_out)
 
-    entity_gap = torch.cat(gaps, -1) if gaps else position.new_zeros(*batch, n, 0)
-    entity_seen = entity_gap <= cfg.sensing_radius
-    if cfg.k_nearest is not None and entity_gap.shape[-1] > cfg.k_nearest:
+    if cfg.k_nearest is not None and sum(map(len, gaps)) > cfg.k_nearest:
         # keep only the k nearest entities' rows (gathered, not masked: the QP's cost grows
         # with its row count, so the per-agent cost stays flat however many agents there are)
-        nearest = entity_gap.masked_fill(~entity_seen, float("inf")).topk(
-            cfg.k_nearest, dim=-1, largest=False).indices
-        rows = [torch.cat(rows, -2).gather(-2, nearest.unsqueeze(-1).expand(*nearest.shape, d))]
-        rhs, domain, shared = ([torch.cat(x, -1).gather(-1, nearest)]
-                               for x in (rhs, domain, shared))
-        entity_seen = entity_seen.gather(-1, nearest)
-    seen.append(entity_seen)
+        gap = torch.cat(gaps)
+        nearest = gap.masked_fill(gap > cfg.sensing_radius, float("inf")).topk(
+            cfg.k_nearest, dim=0, largest=False).indices
+        rows = [torch.cat(rows, 1).gather(1, nearest.unsqueeze(0).expand(d, *nearest.shape))]
+        rhs, weights = ([torch.cat(x).gather(0, nearest)] for x in (rhs, weights))
 
     if arena_half_size is not None:
         eye = torch.eye(d, dtype=position.dtype, device=position.device)
-        normal = torch.cat([eye, -eye]).expand(*batch, n, 2 * d, d)
-        gap = torch.cat([arena_half_size - position, arena_half_size + position], -1) - agent_radius
-        row, b, _, ok = wall_barrier(normal, gap, velocity.unsqueeze(-2), braking,
+        normal = torch.cat([eye, -eye], 1).view(d, 2 * d, *[1] * (1 + len(batch)))
+        gap = torch.cat([arena_half_size - position, arena_half_size + position]) - agent_radius
+        row, b, _, ok = wall_barrier(normal, gap, velocity.unsqueeze(1), braking,
                                      cfg.d_s + cfg.margin, cfg.gamma, cfg.barrier)
-        rows.append(row), rhs.append(b), domain.append(ok), shared.append(torch.zeros_like(ok))
-        seen.append(gap <= cfg.sensing_radius)
+        row, b, group_out = _as_qp_rows(row, b, ok, (gap <= cfg.sensing_radius) & runs, full)
+        rows.append(row), rhs.append(b), weights.append(torch.full_like(b, cfg.fallback_weight))
+        out = torch.maximum(out, group_out)
 
-    A = torch.cat(rows, -2) if rows else position.new_zeros(*batch, n, 0, d)
-    b = torch.cat(rhs, -1) if rhs else position.new_zeros(*batch, n, 0)
-    mask = torch.cat(seen, -1)
-    if noncooperative is not None:
-        mask = mask & ~noncooperative.unsqueeze(-1)  # they do not run the shield
-    ok = torch.cat(domain, -1) if domain else torch.ones_like(mask)
-    cooperative = torch.cat(shared, -1) if shared else torch.zeros_like(mask)
-    # outside the domain: demand full acceleration along -row (away from the entity)
-    unit = A / A.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    A = torch.where(ok.unsqueeze(-1), A, unit)
-    b = torch.where(ok, b, -full)
-    return A, b, mask, (~ok & mask).any(-1), cooperative
+    if not rows:
+        return (position.new_zeros(d, 0, n, *batch), *[position.new_zeros(0, n, *batch)] * 2,
+                out > 0)
+    return torch.cat(rows, 1), torch.cat(rhs), torch.cat(weights), out > 0

@@ -35,6 +35,7 @@ always finite.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
@@ -78,60 +79,67 @@ def _dot(x: Tensor, y: Tensor) -> Tensor:
     return out
 
 
-def _gram(A_S: Tensor) -> Tensor:
-    """Gram matrix ``[slot, slot, ...]`` of the rows ``A_S`` ``[slot, d, ...]``."""
-    A_c = A_S.transpose(0, 1)
-    return _dot(A_c.unsqueeze(2), A_c.unsqueeze(1))
+# The closed form and its certificate index rows as ``A_S[slot][component]``, each ``[N]``: under
+# ``torch.compile`` every operation then has the batch's shape and the whole pass is one loop
+# over the batch (with ``[slot, d, N]`` tensors it was a dozen loops through memory, 1.8 ms at
+# 8,192 instances); eager, the ``[slot, d, N]`` tensor of a gather is indexed the same way.
 
 
-def _gram_adjugate(g: Tensor) -> tuple[Tensor, Tensor]:
-    """Adjugate ``[d, d, ...]`` and determinant of symmetric ``g`` ``[d, d, ...]``, d = 2, 3."""
-    d = g.shape[0]
+def _gram(A_S: Sequence[Sequence[Tensor]], pad: Sequence[Tensor]) -> list[list[Tensor]]:
+    """Gram matrix ``G[s][t] = A_S[s] . A_S[t]`` of the active rows, with 1 on the diagonal of
+    the padded slots (which are zero rows) so that it stays invertible."""
+    slots = range(len(A_S))
+    return [[_dot(A_S[s], A_S[t]) + (pad[s] if s == t else 0) for t in slots] for s in slots]
+
+
+def _gram_adjugate(g: Sequence[Sequence[Tensor]]) -> tuple[list[list[Tensor]], Tensor]:
+    """Adjugate and determinant of a symmetric ``d x d`` matrix of ``[N]`` entries, d = 2, 3."""
+    d = len(g)
     if d == 2:
-        adj = torch.stack([torch.stack([g[1, 1], -g[0, 1]]), torch.stack([-g[1, 0], g[0, 0]])])
-        return adj, g[0, 0] * g[1, 1] - g[0, 1] * g[1, 0]
+        return [[g[1][1], -g[0][1]], [-g[1][0], g[0][0]]], g[0][0] * g[1][1] - g[0][1] * g[1][0]
     if d == 3:
-        c00 = g[1, 1] * g[2, 2] - g[1, 2] * g[2, 1]
-        c01 = g[1, 2] * g[2, 0] - g[1, 0] * g[2, 2]
-        c02 = g[1, 0] * g[2, 1] - g[1, 1] * g[2, 0]
-        c11 = g[0, 0] * g[2, 2] - g[0, 2] * g[2, 0]
-        c12 = g[0, 2] * g[1, 0] - g[0, 0] * g[1, 2]
-        c22 = g[0, 0] * g[1, 1] - g[0, 1] * g[1, 0]
-        adj = torch.stack([torch.stack([c00, c01, c02]), torch.stack([c01, c11, c12]),
-                           torch.stack([c02, c12, c22])])
-        return adj, g[0, 0] * c00 + g[0, 1] * c01 + g[0, 2] * c02
+        c00 = g[1][1] * g[2][2] - g[1][2] * g[2][1]
+        c01 = g[1][2] * g[2][0] - g[1][0] * g[2][2]
+        c02 = g[1][0] * g[2][1] - g[1][1] * g[2][0]
+        c11 = g[0][0] * g[2][2] - g[0][2] * g[2][0]
+        c12 = g[0][2] * g[1][0] - g[0][0] * g[1][2]
+        c22 = g[0][0] * g[1][1] - g[0][1] * g[1][0]
+        adj = [[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]
+        return adj, g[0][0] * c00 + g[0][1] * c01 + g[0][2] * c02
     raise ValueError(f"the exact safety QP supports action dimension 2 or 3, got {d}")
 
 
+def _combine(A_S: Sequence[Sequence[Tensor]], weights: Sequence[Tensor]) -> list[Tensor]:
+    """``sum_s weights[s] A_S[s]``, per component."""
+    return [_dot([row[c] for row in A_S], weights) for c in range(len(A_S[0]))]
+
+
 def _active_set_solution(
-    u_hat: Tensor, A_S: Tensor, b_S: Tensor, pad: Tensor, on_sphere: Tensor, radius: Tensor
+    u_hat: Tensor, A_S: Sequence[Sequence[Tensor]], b_S: Sequence[Tensor], pad: Sequence[Tensor],
+    on_sphere: Tensor, radius: Tensor
 ) -> Tensor:
     """Closed-form solution of each active set (module docstring).
 
-    ``u_hat`` ``[d, ...]``; ``A_S`` ``[d_slots, d, ...]`` with padded slots zero and flagged by
-    ``pad`` ``[d_slots, ...]``; ``b_S`` ``[d_slots, ...]``; ``on_sphere``, ``radius`` ``[...]``
-    (broadcastable). Returns ``u`` ``[d, ...]``.
+    ``u_hat`` ``[d, N]``; ``A_S[s][c]``, ``b_S[s]``, ``pad[s]`` ``[N]`` for ``d`` slots, padded
+    slots zero and flagged by ``pad``; ``on_sphere``, ``radius`` ``[N]``. Returns ``u`` ``[d, N]``.
     """
     eps = _MIN_DET[u_hat.dtype]
-    d = A_S.shape[0]
-    eye = torch.eye(d, dtype=A_S.dtype, device=A_S.device).view(d, d, *[1] * (A_S.dim() - 2))
-    gram = _gram(A_S) + eye * pad.unsqueeze(0)
-    adj, det = _gram_adjugate(gram)
+    adj, det = _gram_adjugate(_gram(A_S, pad))
     safe_det = torch.where(det.abs() > 0, det, torch.ones_like(det))
-    residual = _dot(A_S.transpose(0, 1), u_hat.unsqueeze(1)) - b_S
-    lam = _dot(adj, residual.unsqueeze(1)) / safe_det  # adj is symmetric
-    nu = _dot(adj, b_S.unsqueeze(1)) / safe_det
-    q = u_hat - _dot(A_S, lam.unsqueeze(1))
-    c = _dot(A_S, nu.unsqueeze(1))
+    residual = [_dot(row, u_hat) - b for row, b in zip(A_S, b_S, strict=True)]
+    lam = [_dot(adj_s, residual) / safe_det for adj_s in adj]  # adj is symmetric
+    nu = [_dot(adj_s, b_S) / safe_det for adj_s in adj]
+    q = [x - y for x, y in zip(u_hat, _combine(A_S, lam), strict=True)]
+    c = _combine(A_S, nu)
     rho2 = radius**2 - _dot(c, c)
-    w = q - c
+    w = [x - y for x, y in zip(q, c, strict=True)]
     w2 = _dot(w, w)
     # double-where: square roots only see safe inputs, so no NaN/inf leaks into gradients
     use = on_sphere & (rho2 > 0) & (w2 > eps**2)
-    rho = torch.where(use, rho2, torch.ones_like(rho2)).sqrt()
-    w_norm = torch.where(use, w2, torch.ones_like(w2)).sqrt()
-    u = torch.where(use, c + (rho / w_norm) * w, q)
-    return u
+    scale = (torch.where(use, rho2, torch.ones_like(rho2)).sqrt()
+             / torch.where(use, w2, torch.ones_like(w2)).sqrt())
+    return torch.stack([torch.where(use, c_i + scale * w_i, q_i)
+                        for c_i, w_i, q_i in zip(c, w, q, strict=True)])
 
 
 def _tolerance(u_hat: Tensor, radius: Tensor, unit: float) -> Tensor:
@@ -143,7 +151,10 @@ def _tolerance(u_hat: Tensor, radius: Tensor, unit: float) -> Tensor:
 def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor) -> Tensor:
     """``u`` ``[d, N]`` satisfies every row of ``A`` ``[d, k, N]``, ``b`` ``[k, N]`` and the
     norm bound, within ``tol``."""
-    rows_ok = (_dot(A, u.unsqueeze(1)) <= b + tol).all(0)
+    # reductions over rows in float (max violation): inductor compiles a bool ``all`` over the
+    # rows into per-element mask conversions, ~10x slower than this (measured at 8 rows)
+    rows_ok = ((_dot(A, u.unsqueeze(1)) - b).amax(0) <= tol if A.shape[1]
+               else torch.ones_like(tol, dtype=torch.bool))
     return rows_ok & (_dot(u, u).sqrt() <= radius + tol)
 
 
@@ -167,10 +178,10 @@ def _unit_rows(A: Tensor, b: Tensor, tol: Tensor, rows_in: Tensor | None
     eps = _MIN_DET[A.dtype] ** 0.5
     norm = _dot(A, A).sqrt()
     live = norm > eps
-    flat_miss = ~live & (b < -tol)
-    if rows_in is not None:
-        live, flat_miss = live & rows_in, flat_miss & rows_in
-    return A / norm.clamp_min(eps), b / norm.clamp_min(eps), live, ~flat_miss.any(0)
+    flat = ~live if rows_in is None else ~live & rows_in
+    live = live if rows_in is None else live & rows_in
+    holds = torch.where(flat, -b, -math.inf).amax(0) <= tol  # float: see _is_feasible
+    return A / norm.clamp_min(eps), b / norm.clamp_min(eps), live, holds
 
 
 def _restrict(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, a: Tensor, beta: Tensor
@@ -321,42 +332,58 @@ def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol_unit: float
     return rows.long(), sphere, feasible
 
 
-def _slot_rows(A: Tensor, b: Tensor, sets: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The active rows ``[slot, d, N]`` (zero on padding), right sides ``[slot, N]`` and padding
-    flags of ``sets`` ``[slot, N]`` (``k`` = padding) from ``A`` ``[d, k, N]``, ``b`` ``[k, N]``."""
+def _slot_rows(A: Tensor, b: Tensor, sets: Tensor, unroll: bool = False
+               ) -> tuple[Sequence[Sequence[Tensor]], Sequence[Tensor], Tensor]:
+    """The active rows ``A_S[slot][component]`` (zero on padding), right sides ``b_S[slot]``,
+    each ``[N]``, and padding flags ``[slot, N]`` of ``sets`` ``[slot, N]`` (``k`` = padding)
+    from ``A`` ``[d, k, N]``, ``b`` ``[k, N]``. ``unroll``: pick them by ``k`` selects, which
+    ``torch.compile`` fuses and vectorises (a gather compiles to scalar indirect loads); eager,
+    one gather (a ``[slot, d, N]`` tensor, indexed the same way) is fewer dispatches."""
     d, k, N = A.shape
     pad = sets == k
-    idx = sets.clamp_max(max(k - 1, 0))
     slots = len(sets)
-    if k == 0:
-        return A.new_zeros(slots, d, N), b.new_zeros(slots, N), pad
+    if unroll or k == 0:
+        A_S = [[A.new_zeros(N) for _ in range(d)] for _ in range(slots)]
+        b_S = [b.new_zeros(N) for _ in range(slots)]
+        for s in range(slots):
+            for j in range(k):
+                hit = sets[s] == j
+                A_S[s] = [torch.where(hit, A[c, j], x) for c, x in enumerate(A_S[s])]
+                b_S[s] = torch.where(hit, b[j], b_S[s])
+        return A_S, b_S, pad
+    idx = sets.clamp_max(k - 1)
     A_S = A.unsqueeze(0).expand(slots, d, k, N).gather(
         2, idx.view(slots, 1, 1, N).expand(slots, d, 1, N)).squeeze(2)
     return (torch.where(pad.unsqueeze(1), 0, A_S), torch.where(pad, 0, b.gather(0, idx)), pad)
 
 
 def _closed_form(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tensor,
-                 on_sphere: Tensor) -> Tensor:
+                 on_sphere: Tensor, unroll: bool = False) -> Tensor:
     """The solution ``[d, N]`` of each instance's active set (differentiable)."""
-    A_S, b_S, pad = _slot_rows(A, b, sets)
+    A_S, b_S, pad = _slot_rows(A, b, sets, unroll)
     return _active_set_solution(u_hat, A_S, b_S, pad, on_sphere, radius)
 
 
 def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tensor,
-               on_sphere: Tensor, unit: float) -> Tensor:
+               on_sphere: Tensor, unit: float, unroll: bool = False) -> Tensor:
     """``u`` ``[d, N]`` is the projection: feasible, and ``u_hat - u`` is a non-negative
     combination of the active rows and (if active) the sphere's normal ``u / ||u||``."""
-    A_S, _, pad = _slot_rows(A, b, sets)
-    normal_slot = on_sphere & pad & (pad.cumsum(0) == 1)  # the first free slot takes the normal
-    A_S = torch.where(normal_slot.unsqueeze(1), u / _dot(u, u).sqrt().clamp_min(1e-300), A_S)
-    pad = pad & ~normal_slot
-    d = len(A_S)
-    eye = torch.eye(d, dtype=A.dtype, device=A.device).unsqueeze(-1)
-    adj, det = _gram_adjugate(_gram(A_S) + eye * pad)
-    lam = _dot(adj, _dot(A_S.transpose(0, 1), (u_hat - u).unsqueeze(1)).unsqueeze(1)) / det
+    A_S, _, pad = _slot_rows(A, b, sets, unroll)
+    normal = u / _dot(u, u).sqrt().clamp_min(1e-300)
+    # the first free slot takes the normal; padding is a suffix, so it is the first slot or
+    # follows a filled one
+    takes_normal = [on_sphere & pad[s] & (~pad[s - 1] if s else True) for s in range(len(pad))]
+    A_S = [[torch.where(flag, n_c, a_c) for n_c, a_c in zip(normal, row, strict=True)]
+           for flag, row in zip(takes_normal, A_S, strict=True)]
+    pad = [p & ~flag for p, flag in zip(pad, takes_normal, strict=True)]
+    adj, det = _gram_adjugate(_gram(A_S, pad))
+    step = u_hat - u
+    lam = [_dot(adj_s, [_dot(row, step) for row in A_S]) / det for adj_s in adj]
     tol = _tolerance(u_hat, radius, unit)
-    return (_is_feasible(u, A, b, radius, tol) & (det > _MIN_DET[A.dtype])
-            & ((lam >= -tol) | pad).all(0))
+    ok = _is_feasible(u, A, b, radius, tol) & (det > _MIN_DET[A.dtype])
+    for lam_s, pad_s in zip(lam, pad, strict=True):
+        ok = ok & ((lam_s >= -tol) | pad_s)
+    return ok
 
 
 #: sections per round of the least-violation search (:func:`_least_violation`)
@@ -394,17 +421,17 @@ def _least_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, unit: fl
 
 def _prepare(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radius: Tensor,
              bound: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Instances ``[N, d]``, ``[N, k, d]``, ``[N, k]``, ``[N]`` as float64 unit rows, the box
-    bound as ``2 d`` more rows (and no sphere), component-first: ``[d, N]``, ``[d, k', N]``,
-    ``[k', N]``, ``[N]``, contiguous (differentiable). Its own graph under ``compile=True``: fused
-    into the search, every read of a row would be a strided gather from the ``[N, k, d]`` input."""
+    """Instances ``[d, N]``, ``[d, k, N]``, ``[k, N]`` (and the mask), ``[N]`` (any strides) as
+    contiguous float64 unit rows, the box bound as ``2 d`` more rows (and no sphere):
+    ``[d, N]``, ``[d, k', N]``, ``[k', N]``, ``[N]`` (differentiable). Its own graph under
+    ``compile=True``: fused into the search, every read of a row from a transposed input would
+    be a strided gather."""
     # the closed forms are evaluated in float64: two near-parallel rows divide by det ~ angle^2
     # and cancel catastrophically in float32 (1e-2 errors at angle 1e-2)
-    # component-first before any arithmetic, so that it runs on contiguous [k, N] blocks
-    u_c, A_c, b_c, r_c = (x.to(torch.float64) for x in (u_hat.T, A.permute(2, 1, 0), b.T, radius))
+    u_c, A_c, b_c, r_c = (x.to(torch.float64) for x in (u_hat, A, b, radius))
     # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1
     square = _dot(A_c, A_c)
-    keep = square > 0 if row_mask is None else row_mask.T & (square > 0)
+    keep = square > 0 if row_mask is None else row_mask & (square > 0)
     norm = torch.where(keep, square, 1).sqrt()  # zero rows: a zero gradient, not NaN
     A_c, b_c = torch.where(keep, A_c / norm, 0), torch.where(keep, b_c / norm, 1)
     if bound == "box":  # the box is 2 d more rows, the sphere is off
@@ -422,7 +449,8 @@ def _solve(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.dtyp
     graph under ``solve_safety_qp(compile=True)``: :class:`QPSolution`'s fields flattened to
     ``[N, d]`` and ``[N]`` (the action differentiable, in ``dtype``; relaxation 0) and which
     instances need the eager repair (an empty set, or a float32 active set that fails the
-    float64 certificate)."""
+    float64 certificate). Flags are int32: inductor stores bool tensors element by element
+    (an [8, 8192] bool output took 0.9 ms, an int32 one 0.02 ms)."""
     with torch.no_grad():
         x = [t.detach() for t in (u_c, A_c, b_c, r_c)]
         # minimal interference: a nominal action that satisfies everything is returned as is
@@ -431,15 +459,15 @@ def _solve(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.dtyp
         sets, on_sphere, found = _search(*(t.to(dtype) for t in x), _TOL[dtype], unroll)
         sets, on_sphere = torch.where(todo, sets, A_c.shape[1]), on_sphere & todo
         found = found | ~todo
-    u = _closed_form(u_c, A_c, b_c, r_c, sets, on_sphere)
+    u = _closed_form(u_c, A_c, b_c, r_c, sets, on_sphere, unroll)
     with torch.no_grad():
         if dtype == torch.float64:
             repair = ~found
         else:  # a float32 search can pick a wrong set among near-parallel rows
             repair = todo & ~(found & _kkt_holds(x[0], u.detach(), *x[1:], sets, on_sphere,
-                                                 _TOL[torch.float64]))
-    return (u.T.to(dtype), ~found, (sets < A_c.shape[1]).sum(0), on_sphere,
-            torch.zeros_like(u_c[0], dtype=dtype), repair)
+                                                 _TOL[torch.float64], unroll))
+    return (u.T.to(dtype), (~found).int(), (sets < A_c.shape[1]).sum(0), on_sphere.int(),
+            torch.zeros_like(u_c[0], dtype=dtype), repair.int())
 
 
 def solve_safety_qp(
@@ -505,44 +533,71 @@ def solve_safety_qp(
     else:
         radius = u_hat.new_full((batch.numel(),), a_max)
     N, k_lin = batch.numel(), A.shape[-2]  # explicit shapes: reshape(-1, 0, d) is ambiguous
-    k = k_lin + (2 * d if bound == "box" else 0)  # the box bound becomes rows
-    flat = [u_hat.reshape(N, d), A.reshape(N, k_lin, d), b.reshape(N, k_lin),
-            None if row_mask is None else row_mask.reshape(N, k_lin), radius]
+    # component-first views; _prepare copies them into contiguous blocks
+    u_c, A_c, b_c = u_hat.reshape(N, d).T, A.reshape(N, k_lin, d).permute(2, 1, 0), b.reshape(
+        N, k_lin).T
+    mask_c, weight_c = (None if x is None else x.reshape(N, k_lin).T
+                        for x in (row_mask, relax_weight))
     # chunks bound the eager search's memory (instances times k^(d-1) sub-rows)
+    k = k_lin + (2 * d if bound == "box" else 0)
     step = max(1, chunk_size // max(1, k) ** (d - 1))
+    parts = [solve_components(u_c[:, i:i + step], A_c[..., i:i + step], b_c[:, i:i + step],
+                              radius[i:i + step], bound,
+                              None if mask_c is None else mask_c[:, i:i + step], compile,
+                              None if weight_c is None else weight_c[:, i:i + step], chunk_size)
+             for i in range(0, N, step)]
+    fields = (p[0] if len(p) == 1 else torch.cat(p) for p in zip(*parts, strict=True))
+    return QPSolution(*(x.reshape(batch + x.shape[1:]) for x in fields))
+
+
+def solve_components(
+    u_hat: Tensor,
+    A: Tensor,
+    b: Tensor,
+    radius: Tensor,
+    bound: str = "norm",
+    row_mask: Tensor | None = None,
+    compile: bool = False,
+    relax_weight: Tensor | None = None,
+    chunk_size: int = 1 << 20,
+) -> QPSolution:
+    """:func:`solve_safety_qp` on component-first instances, unchecked: ``u_hat`` ``[d, N]``,
+    ``A`` ``[d, k, N]``, ``b``, ``row_mask``, ``relax_weight`` ``[k, N]``, ``radius`` ``[N]``
+    (the bound ``a_max``). Returns the solution's fields per instance: ``[N, d]`` and ``[N]``.
+    The layout in which callers that build rows themselves (the shield) avoid two transposes."""
+    d, k_lin, dtype = len(A), A.shape[1], u_hat.dtype
+    k = k_lin + (2 * d if bound == "box" else 0)  # the box bound becomes rows
     prepare, solve = (compiled(_prepare), compiled(_solve)) if compile else (_prepare, _solve)
-    chunks = [flat] if N <= step else [[None if x is None else x[i:i + step] for x in flat]
-                                       for i in range(0, N, step)]
-    unroll = compile and k <= _UNROLL_ROWS
-    parts = [solve(*prepare(*chunk, bound), u_hat.dtype, unroll=unroll) for chunk in chunks]
-    action, infeasible, active_rows, norm_active, relaxation, repair = (
-        p[0] if len(p) == 1 else torch.cat(p) for p in zip(*parts, strict=True))
+    action, infeasible, active_rows, norm_active, relaxation, repair = solve(
+        *prepare(u_hat, A, b, row_mask, radius, bound), dtype, unroll=compile and k <= _UNROLL_ROWS)
+    infeasible, norm_active = infeasible.bool(), norm_active.bool()
     fix = repair.nonzero().squeeze(-1)
     if len(fix):  # few instances, a count new at every call: eager, not one more compile
         # searched again in float64, and the empty ones relaxed first (least violation)
-        u_f, A_f, b_f, r_f = _prepare(*(None if x is None else x[fix] for x in flat), bound)
+        u_f, A_f, b_f, r_f = _prepare(u_hat[:, fix], A[..., fix], b[:, fix],
+                                      None if row_mask is None else row_mask[:, fix],
+                                      radius[fix], bound)
         with torch.no_grad():
             x = [t.detach() for t in (u_f, A_f, b_f, r_f)]
             sets, on_sphere, found = _search(*x, _TOL[torch.float64])
-            weight = (b_f.new_ones(len(fix), k_lin) if relax_weight is None
-                      else relax_weight.detach().to(b_f.dtype).reshape(N, k_lin)[fix])
-            lin = torch.cat([weight, weight.new_zeros(len(fix), k - k_lin)], -1).T  # 0 on box
+            weight = (b_f.new_ones(k_lin, len(fix)) if relax_weight is None
+                      else relax_weight.detach().to(b_f.dtype)[:, fix])
+            lin = torch.cat([weight, weight.new_zeros(k - k_lin, len(fix))])  # 0 on the box
             bad = (~found).nonzero().squeeze(-1)
             # finer tolerance: the relaxed set is a sliver, its projection ill-conditioned
             fine = _TOL[torch.float64] * 1e-3
             relax = torch.zeros_like(r_f)
-            for chunk in bad.split(max(1, step // _SECTIONS)):  # sections multiply the memory
+            # sections multiply the memory
+            for chunk in bad.split(max(1, chunk_size // max(1, k) ** (d - 1) // _SECTIONS)):
                 relax[chunk] = _least_violation(A_f[..., chunk], b_f[..., chunk], r_f[chunk],
                                                 lin[:, chunk], fine)
             if len(bad):
                 sets[:, bad], on_sphere[bad], _ = _search(
                     x[0][:, bad], x[1][..., bad], (x[2] + relax * lin)[:, bad], x[3][bad], fine)
         u_f = _closed_form(u_f, A_f, b_f + relax * lin, r_f, sets, on_sphere)
-        action = action.index_copy(0, fix, u_f.T.to(u_hat.dtype))
+        action = action.index_copy(0, fix, u_f.T.to(dtype))
         infeasible = infeasible.index_copy(0, fix, ~found)
         active_rows = active_rows.index_copy(0, fix, (sets < k).sum(0))
         norm_active = norm_active.index_copy(0, fix, on_sphere)
-        relaxation = relaxation.index_copy(0, fix, relax.to(u_hat.dtype))
-    return QPSolution(action.reshape(*batch, d), infeasible.reshape(batch),
-                      active_rows.reshape(batch), norm_active.reshape(batch),
-                      relaxation.reshape(batch))
+        relaxation = relaxation.index_copy(0, fix, relax.to(dtype))
+    return QPSolution(action, infeasible, active_rows, norm_active, relaxation)

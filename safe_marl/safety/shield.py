@@ -8,6 +8,7 @@ applies it to every action before the base env steps.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -19,8 +20,9 @@ from torchrl.envs import CatFrames, Compose, Transform, UnsqueezeTransform
 
 from safe_marl.compiling import compiled
 from safe_marl.envs.physics import clip_to_norm
-from safe_marl.safety.constraints import BarrierConfig, collision_rows
-from safe_marl.safety.qp import solve_safety_qp
+from safe_marl.safety.components import dot, to_components
+from safe_marl.safety.constraints import BarrierConfig, component_rows
+from safe_marl.safety.qp import solve_components
 
 #: diagnostics written next to the action, in the action's group, each ``[*B, n, 1]``
 DIAGNOSTICS = {
@@ -100,34 +102,63 @@ class CBFSafetyFilter(nn.Module):
                              f"{tuple(action.shape)}, {tuple(position.shape)}, "
                              f"{tuple(velocity.shape)}")
         dtype = action.dtype if action.dtype in (torch.float32, torch.float64) else torch.float32
-        position, velocity = position.to(dtype), velocity.to(dtype)
-        perceived = [None if x is None else (x[..., 0, :] if x.dim() > position.dim() else x)
-                     .to(dtype) for x in (neighbour_position, neighbour_velocity)]
-        rows = compiled(collision_rows) if self.compile else collision_rows
-        A, b, mask, out_of_domain, shared = rows(
-            position, velocity, self.agent_radius, self.action_scale * self.a_max, self.barrier,
-            obstacle_position, obstacle_radius, self.arena_half_size, neighbour_acceleration,
-            None if noncooperative is None else noncooperative.squeeze(-1), *perceived,
-        )
-        if self.drag:
-            b = b + self.drag * (A * velocity.unsqueeze(-2)).sum(-1)
-        # the bound first, as the env applies it: "intervened" then means a barrier acted
-        nominal = action.to(dtype)
-        nominal = (clip_to_norm(nominal, self.a_max) if self.bound == "norm"
-                   else nominal.clamp(-self.a_max, self.a_max))
-        relax_weight = torch.where(shared, 1.0, self.barrier.fallback_weight).to(dtype)
-        sol = solve_safety_qp(nominal, self.action_scale * A, b, mask, self.a_max, self.bound,
-                              compile=self.compile, relax_weight=relax_weight)
-        correction = (sol.action - nominal).norm(dim=-1, keepdim=True)
+        *batch, n, d = position.shape
+        envs = math.prod(batch)
+        # the batch flattened to [envs, ...]; the oldest frame of a perceived-state history
+        flat = [None if x is None else x.reshape(envs, *x.shape[len(batch):])
+                for x in (action, position, velocity, obstacle_position, obstacle_radius,
+                          neighbour_acceleration, noncooperative, neighbour_position,
+                          neighbour_velocity)]
+        flat[7:] = [None if x is None else (x[..., 0, :] if x.dim() > 3 else x) for x in flat[7:]]
+        instances = compiled(_qp_instances) if self.compile else _qp_instances
+        u, A, b, weight, out_of_domain = instances(*flat, self, dtype)
+        sol = solve_components(u, A, b, u.new_full(u.shape[1:], self.a_max), self.bound,
+                               compile=self.compile, relax_weight=weight)
+
+        def per_agent(x: Tensor) -> Tensor:  # [n * envs, ...] agent-major -> [*B, n, ...]
+            return x.view(n, envs, *x.shape[1:]).transpose(0, 1).reshape(*batch, n, -1)
+
+        nominal, safe = per_agent(u.T), per_agent(sol.action)
+        correction = (safe - nominal).norm(dim=-1, keepdim=True)
         intervened = correction > 1e-6 * (1 + nominal.norm(dim=-1, keepdim=True))
         return (
-            sol.action.to(action.dtype),
+            safe.to(action.dtype),
             intervened,
             correction.detach().float(),
-            sol.infeasible.unsqueeze(-1),
-            sol.active_rows.unsqueeze(-1),
-            out_of_domain.unsqueeze(-1),
+            per_agent(sol.infeasible),
+            per_agent(sol.active_rows),
+            per_agent(out_of_domain.flatten()),
         )
+
+
+def _qp_instances(
+    action: Tensor, position: Tensor, velocity: Tensor, obstacle_position: Tensor | None,
+    obstacle_radius: Tensor | None, neighbour_acceleration: Tensor | None,
+    noncooperative: Tensor | None, neighbour_position: Tensor | None,
+    neighbour_velocity: Tensor | None, shield: CBFSafetyFilter, dtype: torch.dtype,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The QP instances of ``envs`` flattened envs (agent vectors ``[envs, n, d]``, see
+    :meth:`CBFSafetyFilter.forward`) component-first, agent-major (instance ``i * envs + e`` is
+    agent ``i`` of env ``e``): nominal actions ``[d, N]``, rows on the action ``[d, K, N]``,
+    right sides and relaxation weights ``[K, N]``, and ``out_of_domain`` ``[n, envs]``. One graph
+    under ``compile``: inputs are read once, transposed, and every row is computed in place."""
+    def vectors(x: Tensor | None, trailing: int = 2) -> Tensor | None:
+        return None if x is None else to_components(x.to(dtype), trailing)
+
+    A, b, weight, out_of_domain = component_rows(
+        vectors(position), vectors(velocity), shield.agent_radius,
+        shield.action_scale * shield.a_max, shield.barrier, vectors(obstacle_position),
+        vectors(obstacle_radius, 1), shield.arena_half_size, vectors(neighbour_acceleration),
+        None if noncooperative is None else to_components(noncooperative.squeeze(-1), 1),
+        vectors(neighbour_position), vectors(neighbour_velocity))
+    if shield.drag:
+        b = b + shield.drag * dot(A, to_components(velocity.to(dtype), 2).unsqueeze(1))
+    # the bound first, as the env applies it: "intervened" then means a barrier acted
+    nominal = action.to(dtype)
+    nominal = (clip_to_norm(nominal, shield.a_max) if shield.bound == "norm"
+               else nominal.clamp(-shield.a_max, shield.a_max))
+    return (to_components(nominal, 2).flatten(1), (shield.action_scale * A).flatten(2),
+            b.flatten(1), weight.flatten(1), out_of_domain)
 
 
 def _group(key: NestedKey) -> tuple[str, ...]:
