@@ -170,10 +170,12 @@ def _as_qp_rows(row: Tensor, b: Tensor, in_domain: Tensor, seen: Tensor, a_max: 
     """A group's rows ``[d, k, ...]``, ``[k, ...]`` as the QP reads them: outside the barrier's
     domain the row demands full acceleration away from the entity; an unseen row is ``0 a <= 1``.
     Also whether a seen row is out of its domain, as a float ``[...]`` (a max over the group)."""
-    row = torch.where(in_domain, row, row / norm(row).clamp_min(1e-12))
-    b = torch.where(in_domain, b, -a_max)
-    out = torch.where(seen & ~in_domain, 1.0, 0.0).amax(0)
-    return torch.where(seen, row, 0), torch.where(seen, b, 1), out
+    # per component, so that both flags are only used at b's shape: compiled, they then stay in
+    # registers instead of going through memory as bool tensors
+    unit = 1 / norm(row).clamp_min(1e-12)
+    row = torch.stack([torch.where(seen, torch.where(in_domain, r, r * unit), 0) for r in row])
+    b = torch.where(seen, torch.where(in_domain, b, -a_max), 1)
+    return row, b, torch.where(seen & ~in_domain, 1.0, 0.0).amax(0)
 
 
 def component_rows(

@@ -433,7 +433,10 @@ def _prepare(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radiu
     square = _dot(A_c, A_c)
     keep = square > 0 if row_mask is None else row_mask & (square > 0)
     norm = torch.where(keep, square, 1).sqrt()  # zero rows: a zero gradient, not NaN
-    A_c, b_c = torch.where(keep, A_c / norm, 0), torch.where(keep, b_c / norm, 1)
+    # per component, so that every use of ``keep`` has its [k, N] shape: compiled, one loop, and
+    # the flag never goes through memory as a bool (see _solve)
+    A_c = torch.stack([torch.where(keep, a / norm, 0) for a in A_c])
+    b_c = torch.where(keep, b_c / norm, 1)
     if bound == "box":  # the box is 2 d more rows, the sphere is off
         d, N = u_c.shape
         eye = torch.eye(d, dtype=A_c.dtype, device=A_c.device).unsqueeze(-1).expand(d, d, N)

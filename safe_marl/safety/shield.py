@@ -20,7 +20,7 @@ from torchrl.envs import CatFrames, Compose, Transform, UnsqueezeTransform
 
 from safe_marl.compiling import compiled
 from safe_marl.envs.physics import clip_to_norm
-from safe_marl.safety.components import dot, to_components
+from safe_marl.safety.components import dot, norm, to_components
 from safe_marl.safety.constraints import BarrierConfig, component_rows
 from safe_marl.safety.qp import solve_components
 
@@ -118,13 +118,13 @@ class CBFSafetyFilter(nn.Module):
         def per_agent(x: Tensor) -> Tensor:  # [n * envs, ...] agent-major -> [*B, n, ...]
             return x.view(n, envs, *x.shape[1:]).transpose(0, 1).reshape(*batch, n, -1)
 
-        nominal, safe = per_agent(u.T), per_agent(sol.action)
-        correction = (safe - nominal).norm(dim=-1, keepdim=True)
-        intervened = correction > 1e-6 * (1 + nominal.norm(dim=-1, keepdim=True))
+        # component-first norms: over a trailing dimension of 2 one takes ~0.2 ms at 8,192
+        correction = norm(sol.action.T - u)
+        intervened = correction > 1e-6 * (1 + norm(u))
         return (
-            safe.to(action.dtype),
-            intervened,
-            correction.detach().float(),
+            per_agent(sol.action).to(action.dtype),
+            per_agent(intervened),
+            per_agent(correction.detach().float()),
             per_agent(sol.infeasible),
             per_agent(sol.active_rows),
             per_agent(out_of_domain.flatten()),
