@@ -103,6 +103,32 @@ def test_wall_row_is_the_barrier_derivative():
                                rtol=1e-6)
 
 
+def test_compiled_filter_matches_the_eager_one():
+    """``compile=True`` (rows, preparation and QP as compiled graphs, masks folded into rows,
+    flags leaving as int32) gives the eager filter's actions and diagnostics, on states with
+    interventions, active walls, obstacles and neighbours."""
+    env = PatrolEnv(num_envs=256, seed=3)
+    td = env.reset()
+    g = torch.Generator().manual_seed(3)
+    cfg = env.config
+    velocity = torch.randn(td["agents", "velocity"].shape, generator=g) * 0.8
+    action = torch.randn(velocity.shape, generator=g) * 1.5
+    state = (td["agents", "position"], velocity, td["obstacles", "position"],
+             td["obstacles", "radius"])
+    outputs = [CBFSafetyFilter(cfg.agent_radius, cfg.a_max, BarrierConfig(d_s=cfg.d_s),
+                               cfg.arena_half_size, compile=compile)(action, *state)
+               for compile in (False, True)]
+    (eager_action, *eager_flags), (compiled_action, *compiled_flags) = outputs
+    torch.testing.assert_close(compiled_action, eager_action, atol=1e-5, rtol=1e-5)
+    for eager_flag, compiled_flag in zip(eager_flags, compiled_flags, strict=True):
+        if eager_flag.dtype == torch.bool or eager_flag.dtype == torch.long:
+            assert torch.equal(eager_flag, compiled_flag)
+        else:
+            torch.testing.assert_close(compiled_flag, eager_flag, atol=1e-5, rtol=1e-5)
+    intervened, _, _, active_rows, _ = eager_flags
+    assert intervened.float().mean() > 0.2 and (active_rows >= 2).any()
+
+
 def test_out_of_domain_commands_full_separation_without_nan():
     # two agents overlapping the required distance: rows demand a_max straight apart
     p = torch.tensor([[[0.0, 0.0], [0.1, 0.0]]])
