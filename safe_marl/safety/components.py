@@ -4,11 +4,13 @@ Vectors are ``[d, ...]`` (the component dimension first, batch dimensions last):
 is then elementwise on large contiguous blocks, which is several times faster on CPU than tiny
 trailing dimensions, eager or compiled (``torch.compile`` fuses such code into vectorised loops
 over the batch; with ``[..., d]`` its innermost loops run over 2 or 3 elements: scalar code).
+
+Compiled code built on these keeps bool tensors out of memory: inductor (torch 2.13, CPU) stores
+and loads them element by element (an ``[8, 8192]`` bool output took 0.9 ms, int32 0.02 ms).
 """
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor
 
 
@@ -24,14 +26,6 @@ def dot(x: Tensor, y: Tensor) -> Tensor:
 def norm(x: Tensor) -> Tensor:
     """Euclidean norm over the leading dimension."""
     return dot(x, x).sqrt()
-
-
-def any_along_first(x: Tensor) -> Tensor:
-    """``x.any(0)`` of bool ``x`` ``[k, ...]``, as a float maximum: inductor compiles a bool
-    reduction into per-element mask conversions (measured ~10x slower at 8 rows)."""
-    if len(x) == 0:
-        return x.new_zeros(x.shape[1:])
-    return torch.where(x, 1.0, 0.0).amax(0) > 0
 
 
 def to_components(x: Tensor, trailing: int) -> Tensor:

@@ -42,6 +42,7 @@ import torch
 from torch import Tensor
 
 from safe_marl.compiling import compiled
+from safe_marl.safety.components import dot
 
 #: feasibility tolerance on normalised rows, relative to ``1 + ||u_hat|| + a_max``
 _TOL = {torch.float64: 1e-9, torch.float32: 2e-5}
@@ -65,18 +66,8 @@ class QPSolution(NamedTuple):
     relaxation: Tensor
 
 
-# Internally vectors are *component-first*, ``[d, ...]``, and row sets ``[slot, d, ...]``: every
-# operation is then elementwise on large contiguous blocks, which is several times faster on CPU
-# than tiny trailing dimensions (batched matmul of 2 x 2 matrices is dominated by overhead).
-
-
-def _dot(x: Tensor, y: Tensor) -> Tensor:
-    """Inner product over the leading (component) dimension, unrolled: a reduction over a
-    dimension of size 2 or 3 runs several times slower than the two or three products."""
-    out = x[0] * y[0]
-    for i in range(1, len(x)):
-        out = out + x[i] * y[i]
-    return out
+# Internally vectors are component-first (:mod:`safe_marl.safety.components`): ``[d, ...]``,
+# row sets ``[slot, d, ...]``.
 
 
 # The closed form and its certificate index rows as ``A_S[slot][component]``, each ``[N]``: under
@@ -89,7 +80,7 @@ def _gram(A_S: Sequence[Sequence[Tensor]], pad: Sequence[Tensor]) -> list[list[T
     """Gram matrix ``G[s][t] = A_S[s] . A_S[t]`` of the active rows, with 1 on the diagonal of
     the padded slots (which are zero rows) so that it stays invertible."""
     slots = range(len(A_S))
-    return [[_dot(A_S[s], A_S[t]) + (pad[s] if s == t else 0) for t in slots] for s in slots]
+    return [[dot(A_S[s], A_S[t]) + (pad[s] if s == t else 0) for t in slots] for s in slots]
 
 
 def _gram_adjugate(g: Sequence[Sequence[Tensor]]) -> tuple[list[list[Tensor]], Tensor]:
@@ -111,7 +102,7 @@ def _gram_adjugate(g: Sequence[Sequence[Tensor]]) -> tuple[list[list[Tensor]], T
 
 def _combine(A_S: Sequence[Sequence[Tensor]], weights: Sequence[Tensor]) -> list[Tensor]:
     """``sum_s weights[s] A_S[s]``, per component."""
-    return [_dot([row[c] for row in A_S], weights) for c in range(len(A_S[0]))]
+    return [dot([row[c] for row in A_S], weights) for c in range(len(A_S[0]))]
 
 
 def _active_set_solution(
@@ -126,14 +117,14 @@ def _active_set_solution(
     eps = _MIN_DET[u_hat.dtype]
     adj, det = _gram_adjugate(_gram(A_S, pad))
     safe_det = torch.where(det.abs() > 0, det, torch.ones_like(det))
-    residual = [_dot(row, u_hat) - b for row, b in zip(A_S, b_S, strict=True)]
-    lam = [_dot(adj_s, residual) / safe_det for adj_s in adj]  # adj is symmetric
-    nu = [_dot(adj_s, b_S) / safe_det for adj_s in adj]
+    residual = [dot(row, u_hat) - b for row, b in zip(A_S, b_S, strict=True)]
+    lam = [dot(adj_s, residual) / safe_det for adj_s in adj]  # adj is symmetric
+    nu = [dot(adj_s, b_S) / safe_det for adj_s in adj]
     q = [x - y for x, y in zip(u_hat, _combine(A_S, lam), strict=True)]
     c = _combine(A_S, nu)
-    rho2 = radius**2 - _dot(c, c)
+    rho2 = radius**2 - dot(c, c)
     w = [x - y for x, y in zip(q, c, strict=True)]
-    w2 = _dot(w, w)
+    w2 = dot(w, w)
     # double-where: square roots only see safe inputs, so no NaN/inf leaks into gradients
     use = on_sphere & (rho2 > 0) & (w2 > eps**2)
     scale = (torch.where(use, rho2, torch.ones_like(rho2)).sqrt()
@@ -145,7 +136,7 @@ def _active_set_solution(
 def _tolerance(u_hat: Tensor, radius: Tensor, unit: float) -> Tensor:
     """Feasibility tolerance ``[N]`` of instances ``u_hat`` ``[d, N]``, scaled like them."""
     finite_r = torch.where(torch.isinf(radius), 0, radius)
-    return unit * (1 + _dot(u_hat, u_hat).sqrt() + finite_r)
+    return unit * (1 + dot(u_hat, u_hat).sqrt() + finite_r)
 
 
 def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor) -> Tensor:
@@ -153,9 +144,9 @@ def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor) -
     norm bound, within ``tol``."""
     # reductions over rows in float (max violation): inductor compiles a bool ``all`` over the
     # rows into per-element mask conversions, ~10x slower than this (measured at 8 rows)
-    rows_ok = ((_dot(A, u.unsqueeze(1)) - b).amax(0) <= tol if A.shape[1]
+    rows_ok = ((dot(A, u.unsqueeze(1)) - b).amax(0) <= tol if A.shape[1]
                else torch.ones_like(tol, dtype=torch.bool))
-    return rows_ok & (_dot(u, u).sqrt() <= radius + tol)
+    return rows_ok & (dot(u, u).sqrt() <= radius + tol)
 
 
 def _hyperplane_basis(a: Tensor) -> Tensor:
@@ -166,7 +157,7 @@ def _hyperplane_basis(a: Tensor) -> Tensor:
     # d = 3: cross ``a`` with the axis it is least aligned with, then complete the frame
     axis = torch.nn.functional.one_hot(a.abs().argmin(0), 3).movedim(-1, 0).to(a.dtype)
     t1 = torch.linalg.cross(a, axis, dim=0)
-    t1 = t1 / _dot(t1, t1).sqrt().clamp_min(_MIN_DET[a.dtype])
+    t1 = t1 / dot(t1, t1).sqrt().clamp_min(_MIN_DET[a.dtype])
     return torch.stack([t1, torch.linalg.cross(a, t1, dim=0)])
 
 
@@ -176,7 +167,7 @@ def _unit_rows(A: Tensor, b: Tensor, tol: Tensor, rows_in: Tensor | None
     normals), which rows count (``rows_in`` and a non-zero normal) and whether the rows with a
     zero normal, the constants ``0 <= b``, all hold."""
     eps = _MIN_DET[A.dtype] ** 0.5
-    norm = _dot(A, A).sqrt()
+    norm = dot(A, A).sqrt()
     live = norm > eps
     flat = ~live if rows_in is None else ~live & rows_in
     live = live if rows_in is None else live & rows_in
@@ -196,8 +187,8 @@ def _restrict(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, a: Tensor, be
     """
     T = _hyperplane_basis(a)
     T_c = T.transpose(0, 1)  # [d, d - 1, *P]
-    return (T, _dot(T_c, u_hat.unsqueeze(1)), _dot(T_c.unsqueeze(2), A.unsqueeze(1)),
-            b - beta.unsqueeze(0) * _dot(A, a.unsqueeze(1)),
+    return (T, dot(T_c, u_hat.unsqueeze(1)), dot(T_c.unsqueeze(2), A.unsqueeze(1)),
+            b - beta.unsqueeze(0) * dot(A, a.unsqueeze(1)),
             (radius**2 - beta**2).clamp_min(0).sqrt())
 
 
@@ -256,7 +247,7 @@ def _project(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
     whether the sphere is active ``[*B]``, and whether the set is non-empty ``[*B]``.
     """
     d, k = A.shape[:2]
-    n = _dot(u_hat, u_hat).sqrt()
+    n = dot(u_hat, u_hat).sqrt()
     sphere = n > radius
     u = torch.where(sphere, u_hat * (radius / n), u_hat)
     # int32, not int64: a 16-lane vector of int64 row indices costs four registers when compiled
@@ -276,7 +267,7 @@ def _project(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
     # vectors as lists of components: every operation of the loop then has the shape [*B]
     u, rest = list(u), list(rest)
     for j, (lifted, sub_rows, sub_sphere, sub_ok) in enumerate(restricted):
-        violated = live[j] & (_dot(A[:, j], u) > b[j])
+        violated = live[j] & (dot(A[:, j], u) > b[j])
         u = [torch.where(violated, new, old) for new, old in zip(lifted, u, strict=True)]
         rest = [torch.where(violated, new, old) for new, old in zip(sub_rows, rest, strict=True)]
         first = torch.where(violated, j, first)
@@ -314,7 +305,7 @@ def _restricted(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor
         y = y.unsqueeze(0)
     else:
         y, rows, sphere, ok = _project(y_hat, sub_A, sub_b, sub_r, tol, rows_in)
-    lifted = beta * a + _dot(y.unsqueeze(1), T)
+    lifted = beta * a + dot(y.unsqueeze(1), T)
     return lifted, rows, sphere, ok & (beta.abs() <= radius + tol)  # the plane meets the ball
 
 
@@ -369,7 +360,7 @@ def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, s
     """``u`` ``[d, N]`` is the projection: feasible, and ``u_hat - u`` is a non-negative
     combination of the active rows and (if active) the sphere's normal ``u / ||u||``."""
     A_S, _, pad = _slot_rows(A, b, sets, unroll)
-    normal = u / _dot(u, u).sqrt().clamp_min(1e-300)
+    normal = u / dot(u, u).sqrt().clamp_min(1e-300)
     # the first free slot takes the normal; padding is a suffix, so it is the first slot or
     # follows a filled one
     takes_normal = [on_sphere & pad[s] & (~pad[s - 1] if s else True) for s in range(len(pad))]
@@ -378,7 +369,7 @@ def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, s
     pad = [p & ~flag for p, flag in zip(pad, takes_normal, strict=True)]
     adj, det = _gram_adjugate(_gram(A_S, pad))
     step = u_hat - u
-    lam = [_dot(adj_s, [_dot(row, step) for row in A_S]) / det for adj_s in adj]
+    lam = [dot(adj_s, [dot(row, step) for row in A_S]) / det for adj_s in adj]
     tol = _tolerance(u_hat, radius, unit)
     ok = _is_feasible(u, A, b, radius, tol) & (det > _MIN_DET[A.dtype])
     for lam_s, pad_s in zip(lam, pad, strict=True):
@@ -430,7 +421,7 @@ def _prepare(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radiu
     # and cancel catastrophically in float32 (1e-2 errors at angle 1e-2)
     u_c, A_c, b_c, r_c = (x.to(torch.float64) for x in (u_hat, A, b, radius))
     # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1
-    square = _dot(A_c, A_c)
+    square = dot(A_c, A_c)
     keep = square > 0 if row_mask is None else row_mask & (square > 0)
     norm = torch.where(keep, square, 1).sqrt()  # zero rows: a zero gradient, not NaN
     # per component, so that every use of ``keep`` has its [k, N] shape: compiled, one loop, and
