@@ -462,7 +462,8 @@ def test_compiled_step_matches_eager():
 
 def test_off_diagonal_lists_the_other_agents_in_order():
     x = torch.arange(2 * 4 * 4 * 3.0).view(2, 4, 4, 3)
-    others = physics.other_agents(4)
+    slot = torch.arange(3)  # row i lists the agents other than i: s if s < i else s + 1
+    others = slot + (slot >= torch.arange(4).unsqueeze(-1))
     assert torch.equal(physics.off_diagonal(x, features=1), x[:, torch.arange(4)[:, None], others])
     gaps = x[..., 0]
     assert torch.equal(physics.off_diagonal(gaps), gaps.gather(-1, others.expand(2, 4, 3)))

@@ -43,16 +43,10 @@ def wall_contact(
     return clamped, torch.where(outward, torch.zeros_like(velocity), velocity)
 
 
-def other_agents(n: int, device: torch.device | str = "cpu") -> Tensor:
-    """``[n, n - 1]`` long: row ``i`` lists the agents other than ``i`` in index order (slot
-    ``s`` holds ``s`` if ``s < i`` else ``s + 1``), to gather per-neighbour quantities."""
-    slot = torch.arange(n - 1, device=device)
-    return slot + (slot >= torch.arange(n, device=device).unsqueeze(-1))
-
-
 def off_diagonal(x: Tensor, features: int = 0) -> Tensor:
     """Entries ``[..., i, j, *F]`` with ``j != i`` of ``x`` ``[..., n, n, *F]`` (``features``
-    trailing dimensions ``F``) as ``[..., n, n - 1, *F]``, in :func:`other_agents`' order. Views
+    trailing dimensions ``F``) as ``[..., n, n - 1, *F]``: slot ``s`` of row ``i`` holds ``j = s``
+    if ``s < i`` else ``s + 1`` (the other agents in index order). Views
     and one copy, no index tensor: it fuses into elementwise code under ``torch.compile``."""
     dim = x.dim() - features - 2
     n = x.shape[dim]

@@ -160,7 +160,7 @@ def collision_rows(
 
 def _neighbour_slots(x: Tensor) -> Tensor:
     """``x`` ``[c, n, *B]`` of every agent's neighbours: ``[c, n - 1, n, *B]``, slot ``s`` of agent
-    ``i`` holding agent ``s`` if ``s < i`` else ``s + 1`` (``physics.other_agents``' order)."""
+    ``i`` holding agent ``s`` if ``s < i`` else ``s + 1`` (``physics.off_diagonal``'s order)."""
     c, n, *batch = x.shape
     return off_diagonal(x.unsqueeze(1).expand(c, n, n, *batch), len(batch)).movedim(2, 1)
 

@@ -464,6 +464,12 @@ def _solve(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.dtyp
             torch.zeros_like(u_c[0], dtype=dtype), repair.int())
 
 
+def _chunk_instances(chunk_size: int, k: int, d: int) -> int:
+    """Instances per chunk: chunks bound the eager search's memory (instances times
+    ``k^(d-1)`` sub-rows) to ``chunk_size``."""
+    return max(1, chunk_size // max(1, k) ** (d - 1))
+
+
 def solve_safety_qp(
     u_hat: Tensor,
     A: Tensor,
@@ -532,9 +538,8 @@ def solve_safety_qp(
         N, k_lin).T
     mask_c, weight_c = (None if x is None else x.reshape(N, k_lin).T
                         for x in (row_mask, relax_weight))
-    # chunks bound the eager search's memory (instances times k^(d-1) sub-rows)
     k = k_lin + (2 * d if bound == "box" else 0)
-    step = max(1, chunk_size // max(1, k) ** (d - 1))
+    step = _chunk_instances(chunk_size, k, d)
     parts = [solve_components(u_c[:, i:i + step], A_c[..., i:i + step], b_c[:, i:i + step],
                               radius[i:i + step], bound,
                               None if mask_c is None else mask_c[:, i:i + step], compile,
@@ -582,7 +587,7 @@ def solve_components(
             fine = _TOL[torch.float64] * 1e-3
             relax = torch.zeros_like(r_f)
             # sections multiply the memory
-            for chunk in bad.split(max(1, chunk_size // max(1, k) ** (d - 1) // _SECTIONS)):
+            for chunk in bad.split(max(1, _chunk_instances(chunk_size, k, d) // _SECTIONS)):
                 relax[chunk] = _least_violation(A_f[..., chunk], b_f[..., chunk], r_f[chunk],
                                                 lin[:, chunk], fine)
             if len(bad):
