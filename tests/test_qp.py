@@ -38,6 +38,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.optimize import nnls
 
+from safe_marl.safety import qp
 from safe_marl.safety.qp import _search, solve_safety_qp
 from safe_marl.safety.reference import solve_reference
 
@@ -563,6 +564,46 @@ def test_relax_weight_decides_which_row_gives_way(bound: str) -> None:
         assert sol.infeasible
         assert float(sol.relaxation) == pytest.approx(t, abs=1e-6)
         assert float(sol.action[0]) == pytest.approx(1 - w * t, abs=1e-6)
+
+
+def test_degenerate_least_violation_is_bisected() -> None:
+    """u_x <= -1 + t against -u_x <= -1.5 + t in 3-D: every point of the plane u_x = 0.25 within
+    the ball is optimal (t = 1.25), a flat valley none of the candidate points lies in (their best
+    is u = 0, t = 1.5); the certificate rejects that bound and the bisection finds t."""
+    A = torch.tensor([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], dtype=F64)
+    b = torch.tensor([-1.0, -1.5], dtype=F64)
+    radius, lin = torch.full((1,), 2.0, dtype=F64), torch.ones(2, 1, dtype=F64)
+    bound = qp._violation_bound(A.T.unsqueeze(-1), b.unsqueeze(-1), radius, lin,
+                                torch.full((1,), 1e-9, dtype=F64), 1 << 20)
+    assert float(bound) == pytest.approx(1.5)
+    sol = solve_safety_qp(torch.tensor([0.0, 0.3, 0.0], dtype=F64), A, b, a_max=2.0)
+    assert sol.infeasible
+    assert float(sol.relaxation) == pytest.approx(1.25, abs=1e-6)
+    assert sol.action.tolist() == pytest.approx([0.25, 0.3, 0.0], abs=1e-6)
+
+
+@pytest.mark.parametrize(("d", "bound", "k"), [(2, "norm", 8), (2, "box", 8), (3, "norm", 6),
+                                               (3, "box", 4)])
+def test_least_violation_candidates_match_bisection(d: int, bound: str, k: int) -> None:
+    """The least violation read off the candidate points equals the bisection's on random
+    infeasible instances, and the certificate accepts it for every one of them."""
+    gen = torch.Generator().manual_seed(d * k)
+    M = 300
+    u, A = (torch.randn(*shape, generator=gen, dtype=F64) for shape in [(d, M), (d, k, M)])
+    b = torch.randn(k, M, generator=gen, dtype=F64) * 0.8 - 0.3
+    weight = torch.where(torch.rand(k, M, generator=gen) < 0.5, 1.0, 0.1).to(F64)
+    u, A, b, radius = qp._prepare(u, A, b, None, torch.ones(M, dtype=F64), bound)
+    lin = torch.cat([weight, weight.new_zeros(A.shape[1] - k, M)])
+    _, _, empty, t = qp._least_violation(u, A, b, radius, lin, 1 << 20)
+    fine = qp._tolerance(u, radius, qp._TOL[F64] * 1e-3)
+    e = empty.nonzero().squeeze(-1)
+    assert len(e) > M / 2
+    start = ((-b[:, e]).clamp_min(0) / torch.where(lin[:, e] > 0, lin[:, e], 1)).amax(0) + 1e-9
+    bisected = qp._bisect_violation(A[..., e], b[:, e], radius[e], lin[:, e], fine[e], start)
+    torch.testing.assert_close(t[e] - 2 * fine[e], bisected, rtol=0, atol=1e-9)
+    bound_t = qp._violation_bound(A, b, radius, lin, qp._tolerance(u, radius, qp._TOL[F64]),
+                                  1 << 20)
+    torch.testing.assert_close(bound_t[e] + 2 * fine[e], t[e], rtol=0, atol=0)
 
 
 def test_no_rows() -> None:

@@ -27,9 +27,10 @@ multipliers) and the few that fail are searched again in float64.
 
 Infeasible instances (the rows and the bound have no common point) fall back to the *least
 maximal violation*: every normalised row (not the bound, norm or box: it stays hard) is relaxed
-by the smallest ``t >= 0`` that makes the problem feasible (found by bisection on the exact
-feasibility test), and the relaxed QP is solved. Such instances are flagged; the result is
-always finite.
+by the smallest ``t >= 0`` that makes the problem feasible, and the relaxed QP is solved. That
+``t`` is read off a finite set of candidate points (the extreme points an optimum can sit at) and
+certified by one feasibility test; the rare degenerate instance the test rejects is bisected.
+Such instances are flagged; the result is always finite.
 """
 
 from __future__ import annotations
@@ -377,25 +378,99 @@ def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, s
     return ok
 
 
-#: sections per round of the least-violation search (:func:`_least_violation`)
+def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor) -> Tensor:
+    """Candidate points ``[M, C, d]`` for the least-violation problem ``min t`` s.t.
+    ``A u <= b + t lin, ||u|| <= radius`` (:func:`_least_violation`; natural layout: ``A``
+    ``[M, k, d]`` unit rows, ``b``, ``lin`` ``[M, k]``, the unrelaxed rows, ``lin = 0``, last).
+
+    It is a linear program in ``(u, t)`` with the ball, so some optimum is an extreme point of
+    the optimal set: either a vertex where ``d + 1`` rows are active, the relaxed ones at the
+    common value ``t`` (off the sphere, fewer active rows would leave a direction along which
+    ``t`` decreases), or a point of the sphere where ``m <= d`` rows are active, the one of
+    their tie set (an affine set in ``u``) where the common value is least (a line meets the
+    sphere in two points: both). The rows of a subset ``S`` tie where
+    ``(lin_0 a_j - lin_j a_0) u = lin_0 b_j - lin_j b_0`` for ``j`` in ``S`` (``S``'s first row
+    ``0`` is relaxed unless all are; those subsets are skipped). Degenerate subsets give
+    ``u = 0``, which is always a candidate (the unrelaxed box rows have ``b > 0``); the caller
+    certifies the result.
+    """
+    M, k, d = A.shape
+    points = [A.new_zeros(M, 1, d)]
+    on_ball = bool(torch.isfinite(radius).all())  # the norm bound; the box has only rows
+    for m in range(1, min(k, d + 1) + 1):
+        if m <= d and not on_ball:
+            continue
+        S = torch.combinations(torch.arange(k, device=A.device), m)  # [C, m]
+        a0, b0, w0 = A[:, S[:, 0]], b[:, S[:, 0]], lin[:, S[:, 0]]  # [M, C, d], [M, C]
+        a_j, b_j, w_j = A[:, S[:, 1:]], b[:, S[:, 1:]], lin[:, S[:, 1:]]
+        E = w0[..., None, None] * a_j - w_j.unsqueeze(-1) * a0.unsqueeze(2)  # [M, C, m-1, d]
+        e = w0.unsqueeze(-1) * b_j - w_j * b0.unsqueeze(-1)  # [M, C, m-1]
+        ok = w0 > 0
+        if m == d + 1:  # a vertex
+            u, info = torch.linalg.solve_ex(E, e)
+            ok = ok & (info == 0) & torch.isfinite(u).all(-1)
+            points.append(torch.where(ok.unsqueeze(-1), u, 0))
+            continue
+        # on the sphere: c the tie set's minimal-norm point, rho the radius of its slice
+        if m > 1:
+            gram_inv, info = torch.linalg.inv_ex(E @ E.mT)
+            pseudo = E.mT @ gram_inv  # [M, C, d, m-1]: c = pseudo e
+            c = (pseudo @ e.unsqueeze(-1)).squeeze(-1)
+            ok = ok & (info == 0) & torch.isfinite(c).all(-1)
+        else:
+            c = torch.zeros_like(a0)
+        rho = (radius[:, None] ** 2 - (c * c).sum(-1)).clamp_min(0).sqrt().unsqueeze(-1)
+        if m == d:  # the tie set is a line: its direction spans E's null space
+            v = (torch.stack([-E[..., 0, 1], E[..., 0, 0]], -1) if d == 2
+                 else torch.linalg.cross(E[..., 0, :], E[..., 1, :]))
+            steps = [v, -v]
+        else:  # least common value: along minus the first row's normal, within the tie set
+            steps = [-(a0 - (pseudo @ (E @ a0.unsqueeze(-1))).squeeze(-1)) if m > 1 else -a0]
+        for step in steps:
+            length = step.norm(dim=-1, keepdim=True)
+            use = (ok & (length.squeeze(-1) > _MIN_DET[A.dtype])).unsqueeze(-1)
+            points.append(torch.where(use, c + rho * step / length.clamp_min(1e-300), 0))
+    return torch.cat(points, 1)
+
+
+def _violation_bound(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Tensor,
+                     chunk_size: int) -> Tensor:
+    """``t`` ``[M]`` at the best of :func:`_violation_points` (component-first ``A`` ``[d, k,
+    M]``, ``b``, ``lin`` ``[k, M]``): an upper bound on the least violation, equal to it unless
+    the optimum is degenerate. A point is first brought into the ball; it counts if it satisfies
+    the unrelaxed rows within ``tol`` ``[M]``."""
+    A_n, b_n, lin_n = A.permute(2, 1, 0), b.T, lin.T
+    M, k, d = A_n.shape
+    if k == 0:  # the ball alone is never empty
+        return b.new_zeros(M)
+    points = 1 + 2 * sum(math.comb(k, m) for m in range(1, d + 1)) + math.comb(k, d + 1)
+    relaxed = lin_n > 0
+    scale = torch.where(relaxed, lin_n, 1)
+    bounds = []
+    step = max(1, chunk_size // (points * k))  # the [M, points, k] row values bound the memory
+    for i in range(0, M, step):
+        part = slice(i, i + step)
+        u = _violation_points(A_n[part], b_n[part], lin_n[part], radius[part])
+        u = u * (radius[part, None, None] / u.norm(dim=-1, keepdim=True)).clamp(max=1)
+        excess = u @ A_n[part].mT - b_n[part].unsqueeze(1)  # [M, C, k]
+        t = torch.where(relaxed[part, None], excess / scale[part, None], -math.inf).amax(-1)
+        hard = torch.where(relaxed[part, None], -math.inf, excess).amax(-1)
+        bounds.append(torch.where(hard <= tol[part, None], t, math.inf).amin(-1))
+    return torch.cat(bounds).clamp_min(0)
+
+
+#: sections per round of the least-violation bisection (:func:`_bisect_violation`)
 _SECTIONS = 64
 
 
-def _least_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, unit: float,
-                     sections: int = _SECTIONS) -> Tensor:
-    """Smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is feasible.
-
-    ``lin`` ``[k, n]`` holds each row's relaxation weight (> 0 on the linear rows, 0 on the box
-    rows: the bound is never relaxed).
-    Feasibility is monotone in ``t``, so the bracket is cut into ``sections`` per round, all
-    tested in one batched :func:`_project` call: ``log2(sections)`` bits a round, 42 in all.
-    """
-    # u = 0 is feasible at t = hi (box rows have b = a_max > 0)
-    hi = ((-b).clamp_min(0) / torch.where(lin > 0, lin, 1)).amax(0) * (1 + 1e-6) + 1e-12
+def _bisect_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Tensor,
+                      hi: Tensor, sections: int = _SECTIONS) -> Tensor:
+    """The least violation by bisection on ``[0, hi]`` (``hi`` feasible), for the instances
+    whose optimum :func:`_violation_bound` missed. Feasibility is monotone in ``t``, so the
+    bracket is cut into ``sections`` per round, all tested in one batched :func:`_project`
+    call: ``log2(sections)`` bits a round, 42 in all. Returns the bracket's feasible end."""
     lo = torch.zeros_like(hi)
-    n = hi.shape[-1]
-    zero = A.new_zeros(A.shape[0], sections - 1, n)
-    tol = _tolerance(zero, radius, unit)
+    zero = A.new_zeros(A.shape[0], sections - 1, hi.shape[-1])
     frac = torch.arange(1, sections, dtype=A.dtype, device=A.device).unsqueeze(-1) / sections
     for _ in range(math.ceil(42 / math.log2(sections))):
         t = lo + (hi - lo) * frac  # [sections - 1, n]
@@ -403,11 +478,64 @@ def _least_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, unit: fl
                       radius, tol)[3]
         below = (~ok).sum(0)  # sections known infeasible
         lo, hi = lo + (hi - lo) * below / sections, lo + (hi - lo) * (below + 1) / sections
-    # the test above accepts points violating by up to its tolerance, so ``hi`` may undercut the
-    # exact minimum by that much; the relaxed set can then be empty for the exact candidates of
-    # another ``u_hat`` (e.g. a tangent point of the sphere with rho^2 < 0). Two tolerances more
-    # make it non-empty with interior, so the final search always finds its projection.
-    return hi + 2 * tol[0]
+    return hi
+
+
+def _relaxed_search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, t: Tensor,
+                    tol: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_project` of every instance with its rows relaxed by each ``t[c]`` (``t``, ``tol``
+    ``[copies, M]``), as one batched call: active sets ``[d, copies, M]``, sphere flags and
+    non-emptiness ``[copies, M]``."""
+    copies, M = t.shape
+    _, sets, sphere, found = _project(
+        u_hat.repeat(1, copies), A.repeat(1, 1, copies),
+        (b.unsqueeze(1) + lin.unsqueeze(1) * t).flatten(1), radius.repeat(copies), tol.flatten())
+    return sets.long().view(len(sets), copies, M), sphere.view(copies, M), found.view(copies, M)
+
+
+def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor,
+                     chunk_size: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Search prepared float64 instances (no autograd) and relax the empty ones by the least
+    violation: the smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is
+    feasible (``lin`` ``[k, M]``: each row's relaxation weight, > 0 on the linear rows, 0 on the
+    box rows: the bound is never relaxed).
+
+    ``t`` comes from :func:`_violation_bound`, certified by one more feasibility test: the set
+    must be empty at ``t - delta``. The search at ``t = 0``, the relaxed search and that test run
+    as one batched :func:`_project` call (eager, this path is dispatch-bound); instances the test
+    rejects (degenerate optima) are bisected.
+
+    Returns the active sets ``[d, M]`` and sphere flags of the (relaxed) projection, whether the
+    unrelaxed set was empty, and ``t`` (0 for the others), all ``[M]`` but the sets.
+    """
+    tol = _tolerance(u_hat, radius, _TOL[torch.float64])
+    # finer tolerance for the relaxed set: a sliver, its projection ill-conditioned
+    fine = _tolerance(u_hat, radius, _TOL[torch.float64] * 1e-3)
+    hi = _violation_bound(A, b, radius, lin, tol, chunk_size)
+    # the feasibility test accepts sets empty by up to its tolerance, so a t that undercuts the
+    # least violation by that much may pass: two tolerances more make the relaxed set non-empty
+    # with interior (the final search always finds its projection); delta is well past it
+    relaxed = torch.where(lin > 0, lin, math.inf).amin(0)
+    delta = 4 * fine / relaxed.clamp_max(1)
+
+    sets, sphere, found = _relaxed_search(u_hat, A, b, radius, lin,
+                                          torch.stack([torch.zeros_like(hi), hi + 2 * fine,
+                                                       hi - delta]),
+                                          torch.stack([tol, fine, fine]))
+    empty = ~found[0]
+    t = torch.where(empty, hi + 2 * fine, 0)
+    sets, sphere = torch.where(empty, sets[:, 1], sets[:, 0]), torch.where(empty, sphere[1],
+                                                                            sphere[0])
+    missed = (empty & found[2]).nonzero().squeeze(-1)
+    per_part = max(1, _chunk_instances(chunk_size, A.shape[1], len(A)) // _SECTIONS)  # sections
+    for part in missed.split(per_part) if len(missed) else ():  # multiply the memory
+        t[part] = _bisect_violation(A[..., part], b[:, part], radius[part], lin[:, part],
+                                    fine[part], hi[part]) + 2 * fine[part]
+        part_sets, part_sphere, _ = _relaxed_search(
+            u_hat[:, part], A[..., part], b[:, part], radius[part], lin[:, part],
+            t[part].unsqueeze(0), fine[part].unsqueeze(0))
+        sets[:, part], sphere[part] = part_sets[:, 0], part_sphere[0]
+    return sets, sphere, empty, t
 
 
 def _prepare(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radius: Tensor,
@@ -577,25 +705,14 @@ def solve_components(
                                       None if row_mask is None else row_mask[:, fix],
                                       radius[fix], bound)
         with torch.no_grad():
-            x = [t.detach() for t in (u_f, A_f, b_f, r_f)]
-            sets, on_sphere, found = _search(*x, _TOL[torch.float64])
             weight = (b_f.new_ones(k_lin, len(fix)) if relax_weight is None
                       else relax_weight.detach().to(b_f.dtype)[:, fix])
             lin = torch.cat([weight, weight.new_zeros(k - k_lin, len(fix))])  # 0 on the box
-            bad = (~found).nonzero().squeeze(-1)
-            # finer tolerance: the relaxed set is a sliver, its projection ill-conditioned
-            fine = _TOL[torch.float64] * 1e-3
-            relax = torch.zeros_like(r_f)
-            # sections multiply the memory
-            for chunk in bad.split(max(1, _chunk_instances(chunk_size, k, d) // _SECTIONS)):
-                relax[chunk] = _least_violation(A_f[..., chunk], b_f[..., chunk], r_f[chunk],
-                                                lin[:, chunk], fine)
-            if len(bad):
-                sets[:, bad], on_sphere[bad], _ = _search(
-                    x[0][:, bad], x[1][..., bad], (x[2] + relax * lin)[:, bad], x[3][bad], fine)
+            sets, on_sphere, empty, relax = _least_violation(
+                *(t.detach() for t in (u_f, A_f, b_f, r_f)), lin, chunk_size)
         u_f = _closed_form(u_f, A_f, b_f + relax * lin, r_f, sets, on_sphere)
         action = action.index_copy(0, fix, u_f.T.to(dtype))
-        infeasible = infeasible.index_copy(0, fix, ~found)
+        infeasible = infeasible.index_copy(0, fix, empty)
         active_rows = active_rows.index_copy(0, fix, (sets < k).sum(0))
         norm_active = norm_active.index_copy(0, fix, on_sphere)
         relaxation = relaxation.index_copy(0, fix, relax.to(dtype))
