@@ -184,14 +184,18 @@ def bench_shield(batches: list[int], row_counts: list[int], dtypes: list[torch.d
 
 
 def _step_rate(env, steps: int, repeats: int, agents: int) -> float:
-    """Agent-steps per second of ``env.step`` with fixed random actions (no reset timed)."""
-    td = env.reset()
-    action = env.full_action_spec.rand()
+    """Agent-steps per second of a rollout as a collector runs it: ``step_and_maybe_reset``
+    with fresh uniform random actions every step (drawn beforehand, not timed), episodes
+    ending and resetting as they do."""
+    actions = [env.full_action_spec.rand() for _ in range(8)]
+    state = [env.reset()]
 
     def run() -> None:
-        for _ in range(steps):
-            td.update(action)
-            env.step(td)
+        td = state[0]
+        for i in range(steps):
+            td.update(actions[i % len(actions)])
+            _, td = env.step_and_maybe_reset(td)
+        state[0] = td
 
     return env.batch_size.numel() * agents * steps / median_seconds(run, repeats)
 

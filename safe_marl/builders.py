@@ -25,7 +25,7 @@ def make_safety_filter(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> CBFSa
 
 
 def shield_state_keys(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> dict[str, NestedKey]:
-    """The optional entries the shield reads, as :func:`make_safety_module` keywords."""
+    """The optional entries the shield reads, as :func:`~safe_marl.safety.filter_keys` keywords."""
     keys: dict[str, NestedKey] = {}
     if shield_cfg.barrier.cooperation == "observed":
         keys["neighbour_acceleration_key"] = NEIGHBOUR_ACCELERATION

@@ -136,9 +136,9 @@ def test_noncooperative_barrier_stops_a_pursuer_the_cooperative_split_does_not()
 
 def test_builders_wire_delay_and_noncooperative_keys():
     env = make_env(PatrolConfig(**PURSUIT), ShieldConfig(sensing_delay=2), 4, 0)
-    module = env.transform[-1].module
-    assert ("agents", "noncooperative") in module.in_keys
-    assert ("agents", "perceived_position") in module.in_keys
+    read = env.transform[-1].filter_in_keys
+    assert read["noncooperative"] == ("agents", "noncooperative")
+    assert read["neighbour_position"] == ("agents", "perceived_position")
     check_env_specs(env)
 
 

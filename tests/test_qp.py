@@ -592,7 +592,7 @@ def test_least_violation_candidates_match_bisection(d: int, bound: str, k: int) 
     u, A = (torch.randn(*shape, generator=gen, dtype=F64) for shape in [(d, M), (d, k, M)])
     b = torch.randn(k, M, generator=gen, dtype=F64) * 0.8 - 0.3
     weight = torch.where(torch.rand(k, M, generator=gen) < 0.5, 1.0, 0.1).to(F64)
-    u, A, b, radius = qp._prepare(u, A, b, None, torch.ones(M, dtype=F64), bound)
+    u, A, b, radius = qp.prepare_instances(u, A, b, None, torch.ones(M, dtype=F64), bound)
     lin = torch.cat([weight, weight.new_zeros(A.shape[1] - k, M)])
     _, _, empty, t = qp._least_violation(u, A, b, radius, lin, 1 << 20)
     fine = qp._tolerance(u, radius, qp._TOL[F64] * 1e-3)

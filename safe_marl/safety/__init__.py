@@ -6,6 +6,7 @@ from safe_marl.safety.shield import (
     CBFSafetyFilter,
     CBFShield,
     delayed_states,
+    filter_keys,
     make_safety_module,
 )
 
@@ -16,6 +17,7 @@ __all__ = [
     "QPSolution",
     "collision_rows",
     "delayed_states",
+    "filter_keys",
     "make_safety_module",
     "solve_safety_qp",
 ]

@@ -538,8 +538,8 @@ def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: T
     return sets, sphere, empty, t
 
 
-def _prepare(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radius: Tensor,
-             bound: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None,
+                      radius: Tensor, bound: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Instances ``[d, N]``, ``[d, k, N]``, ``[k, N]`` (and the mask), ``[N]`` (any strides) as
     contiguous float64 unit rows, the box bound as ``2 d`` more rows (and no sphere):
     ``[d, N]``, ``[d, k', N]``, ``[k', N]``, ``[N]`` (differentiable). Its own graph under
@@ -553,7 +553,7 @@ def _prepare(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radiu
     keep = square > 0 if row_mask is None else row_mask & (square > 0)
     norm = torch.where(keep, square, 1).sqrt()  # zero rows: a zero gradient, not NaN
     # per component, so that every use of ``keep`` has its [k, N] shape: compiled, one loop, and
-    # the flag never goes through memory as a bool (see _solve)
+    # the flag never goes through memory as a bool (see batch_pass)
     A_c = torch.stack([torch.where(keep, a / norm, 0) for a in A_c])
     b_c = torch.where(keep, b_c / norm, 1)
     if bound == "box":  # the box is 2 d more rows, the sphere is off
@@ -565,11 +565,12 @@ def _prepare(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radiu
     return u_c.contiguous(), A_c.contiguous(), b_c.contiguous(), r_c.contiguous()
 
 
-def _solve(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.dtype,
-           unroll: bool = False) -> tuple[Tensor, ...]:
-    """The pass over the whole prepared batch (:func:`_prepare`), searched in ``dtype``, one
-    graph under ``solve_safety_qp(compile=True)``: :class:`QPSolution`'s fields flattened to
-    ``[N, d]`` and ``[N]`` (the action differentiable, in ``dtype``; relaxation 0) and which
+def batch_pass(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.dtype,
+               unroll: bool = False) -> tuple[Tensor, ...]:
+    """The pass over the whole prepared batch (:func:`prepare_instances`), searched in
+    ``dtype``, one graph under ``solve_safety_qp(compile=True)``: :class:`QPSolution`'s fields
+    flattened to ``[N, d]`` and ``[N]`` (the action differentiable, in ``dtype``; relaxation 0)
+    and which
     instances need the eager repair (an empty set, or a float32 active set that fails the
     float64 certificate). Flags are int32: inductor stores bool tensors element by element
     (an [8, 8192] bool output took 0.9 ms, an int32 one 0.02 ms)."""
@@ -661,7 +662,7 @@ def solve_safety_qp(
     else:
         radius = u_hat.new_full((batch.numel(),), a_max)
     N, k_lin = batch.numel(), A.shape[-2]  # explicit shapes: reshape(-1, 0, d) is ambiguous
-    # component-first views; _prepare copies them into contiguous blocks
+    # component-first views; prepare_instances copies them into contiguous blocks
     u_c, A_c, b_c = u_hat.reshape(N, d).T, A.reshape(N, k_lin, d).permute(2, 1, 0), b.reshape(
         N, k_lin).T
     mask_c, weight_c = (None if x is None else x.reshape(N, k_lin).T
@@ -690,20 +691,34 @@ def solve_components(
 ) -> QPSolution:
     """:func:`solve_safety_qp` on component-first instances, unchecked: ``u_hat`` ``[d, N]``,
     ``A`` ``[d, k, N]``, ``b``, ``row_mask``, ``relax_weight`` ``[k, N]``, ``radius`` ``[N]``
-    (the bound ``a_max``). Returns the solution's fields per instance: ``[N, d]`` and ``[N]``.
-    The layout in which callers that build rows themselves (the shield) avoid two transposes."""
-    d, k_lin, dtype = len(A), A.shape[1], u_hat.dtype
-    k = k_lin + (2 * d if bound == "box" else 0)  # the box bound becomes rows
-    prepare, solve = (compiled(_prepare), compiled(_solve)) if compile else (_prepare, _solve)
-    action, infeasible, active_rows, norm_active, relaxation, repair = solve(
-        *prepare(u_hat, A, b, row_mask, radius, bound), dtype, unroll=compile and k <= _UNROLL_ROWS)
+    (the bound ``a_max``). Returns the solution's fields per instance: ``[N, d]`` and ``[N]``."""
+    prepare, solve = ((compiled(prepare_instances), compiled(batch_pass)) if compile
+                      else (prepare_instances, batch_pass))
+    prepared = prepare(u_hat, A, b, row_mask, radius, bound)
+    fields = solve(*prepared, u_hat.dtype, unroll=compile and unrolls(A.shape[1], len(A), bound))
+    return finish(fields, prepared, A.shape[1], relax_weight, chunk_size)
+
+
+def unrolls(rows: int, d: int, bound: str) -> bool:
+    """Whether a compiled pass unrolls the plane search of ``rows`` linear rows."""
+    return rows + (2 * d if bound == "box" else 0) <= _UNROLL_ROWS
+
+
+def finish(
+    fields: Sequence[Tensor], prepared: Sequence[Tensor], k_lin: int,
+    relax_weight: Tensor | None = None, chunk_size: int = 1 << 20,
+) -> QPSolution:
+    """The :class:`QPSolution` of a pass (:func:`batch_pass`'s ``fields``) over ``prepared``
+    instances (:func:`prepare_instances`) of ``k_lin`` linear rows (the box's follow), with the
+    instances it flagged solved again eagerly (``relax_weight`` as in
+    :func:`solve_components`)."""
+    action, infeasible, active_rows, norm_active, relaxation, repair = fields
     infeasible, norm_active = infeasible.bool(), norm_active.bool()
     fix = repair.nonzero().squeeze(-1)
     if len(fix):  # few instances, a count new at every call: eager, not one more compile
         # searched again in float64, and the empty ones relaxed first (least violation)
-        u_f, A_f, b_f, r_f = _prepare(u_hat[:, fix], A[..., fix], b[:, fix],
-                                      None if row_mask is None else row_mask[:, fix],
-                                      radius[fix], bound)
+        u_f, A_f, b_f, r_f = (x[..., fix] for x in prepared)
+        k = A_f.shape[1]
         with torch.no_grad():
             weight = (b_f.new_ones(k_lin, len(fix)) if relax_weight is None
                       else relax_weight.detach().to(b_f.dtype)[:, fix])
@@ -711,9 +726,9 @@ def solve_components(
             sets, on_sphere, empty, relax = _least_violation(
                 *(t.detach() for t in (u_f, A_f, b_f, r_f)), lin, chunk_size)
         u_f = _closed_form(u_f, A_f, b_f + relax * lin, r_f, sets, on_sphere)
-        action = action.index_copy(0, fix, u_f.T.to(dtype))
+        action = action.index_copy(0, fix, u_f.T.to(action.dtype))
         infeasible = infeasible.index_copy(0, fix, empty)
         active_rows = active_rows.index_copy(0, fix, (sets < k).sum(0))
         norm_active = norm_active.index_copy(0, fix, on_sphere)
-        relaxation = relaxation.index_copy(0, fix, relax.to(dtype))
+        relaxation = relaxation.index_copy(0, fix, relax.to(relaxation.dtype))
     return QPSolution(action, infeasible, active_rows, norm_active, relaxation)

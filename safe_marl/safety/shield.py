@@ -22,7 +22,7 @@ from safe_marl.compiling import compiled
 from safe_marl.envs.physics import clip_to_norm
 from safe_marl.safety.components import dot, norm, to_components
 from safe_marl.safety.constraints import BarrierConfig, component_rows
-from safe_marl.safety.qp import solve_components
+from safe_marl.safety.qp import batch_pass, finish, prepare_instances, unrolls
 
 #: diagnostics written next to the action, in the action's group, each ``[*B, n, 1]``
 DIAGNOSTICS = {
@@ -110,25 +110,44 @@ class CBFSafetyFilter(nn.Module):
                           neighbour_acceleration, noncooperative, neighbour_position,
                           neighbour_velocity)]
         flat[7:] = [None if x is None else (x[..., 0, :] if x.dim() > 3 else x) for x in flat[7:]]
-        instances = compiled(_qp_instances) if self.compile else _qp_instances
-        u, A, b, weight, out_of_domain = instances(*flat, self, dtype)
-        sol = solve_components(u, A, b, u.new_full(u.shape[1:], self.a_max), self.bound,
-                               compile=self.compile, relax_weight=weight)
+        instances, solve = ((compiled(_prepared_instances), compiled(batch_pass)) if self.compile
+                            else (_prepared_instances, batch_pass))
+        prepared, weight, out_of_domain = instances(*flat, self, dtype)
+        unroll = self.compile and unrolls(weight.shape[0], d, self.bound)
+        fields = solve(*prepared, dtype, unroll)
+        sol = finish(fields, prepared, len(weight), weight)  # repairs what the pass flagged
+        correction, intervened = _corrections(prepared[0], sol.action)
 
         def per_agent(x: Tensor) -> Tensor:  # [n * envs, ...] agent-major -> [*B, n, ...]
             return x.view(n, envs, *x.shape[1:]).transpose(0, 1).reshape(*batch, n, -1)
 
-        # component-first norms: over a trailing dimension of 2 one takes ~0.2 ms at 8,192
-        correction = norm(sol.action.T - u)
-        intervened = correction > 1e-6 * (1 + norm(u))
-        return (
-            per_agent(sol.action).to(action.dtype),
-            per_agent(intervened),
-            per_agent(correction.detach().float()),
-            per_agent(sol.infeasible),
-            per_agent(sol.active_rows),
-            per_agent(out_of_domain.flatten()),
-        )
+        return (per_agent(sol.action).to(action.dtype), per_agent(intervened).bool(),
+                per_agent(correction), per_agent(sol.infeasible).bool(),
+                per_agent(sol.active_rows), per_agent(out_of_domain.flatten()))
+
+
+def _prepared_instances(
+    action: Tensor, position: Tensor, velocity: Tensor, obstacle_position: Tensor | None,
+    obstacle_radius: Tensor | None, neighbour_acceleration: Tensor | None,
+    noncooperative: Tensor | None, neighbour_position: Tensor | None,
+    neighbour_velocity: Tensor | None, shield: CBFSafetyFilter, dtype: torch.dtype,
+) -> tuple[tuple[Tensor, ...], Tensor, Tensor]:
+    """:func:`_qp_instances` as the solver's pass reads them
+    (:func:`~safe_marl.safety.qp.prepare_instances`), their relaxation weights and
+    ``out_of_domain``: one graph under ``compile``."""
+    u, A, b, weight, out_of_domain = _qp_instances(
+        action, position, velocity, obstacle_position, obstacle_radius, neighbour_acceleration,
+        noncooperative, neighbour_position, neighbour_velocity, shield, dtype)
+    radius = u.new_full(u.shape[1:], shield.a_max)
+    return prepare_instances(u, A, b, None, radius, shield.bound), weight, out_of_domain
+
+
+def _corrections(u: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
+    """``||u_safe - u_nominal||`` (float32) and whether the shield intervened (int32: compiled,
+    bools are stored element by element, see :mod:`~safe_marl.safety.components`), ``[N]``, of
+    nominal actions ``u`` ``[d, N]`` and safe ones ``action`` ``[N, d]``."""
+    correction = norm(action.T - u)  # component-first: over a trailing dimension of 2 a norm
+    return correction.detach().float(), (correction > 1e-6 * (1 + norm(u))).int()  # took 0.2 ms
 
 
 def _qp_instances(
@@ -165,8 +184,7 @@ def _group(key: NestedKey) -> tuple[str, ...]:
     return tuple(key[:-1]) if isinstance(key, tuple) else ()
 
 
-def make_safety_module(
-    safety_filter: CBFSafetyFilter,
+def filter_keys(
     action_key: NestedKey = ("agents", "action"),
     position_key: NestedKey = ("agents", "position"),
     velocity_key: NestedKey = ("agents", "velocity"),
@@ -177,12 +195,10 @@ def make_safety_module(
     neighbour_position_key: NestedKey | None = None,
     neighbour_velocity_key: NestedKey | None = None,
     out_action_key: NestedKey | None = None,
-) -> TensorDictModule:
-    """The filter as a ``TensorDictModule``: reads the keys, writes the safe action to
-    ``out_action_key`` (default: in place of the nominal one) and the diagnostics beside it.
-    Optional keys left ``None`` are not read (see :meth:`CBFSafetyFilter.forward`).
-
-    Differentiable: put it after an actor to train through the safety layer.
+) -> tuple[dict[str, NestedKey], list[NestedKey]]:
+    """Where the filter reads each argument of :meth:`CBFSafetyFilter.forward` (``{argument:
+    key}``; optional keys left ``None`` are not read) and where it writes the safe action
+    (``out_action_key``, default: in place of the nominal one) and the diagnostics (beside it).
     """
     in_keys = {"action": action_key, "position": position_key, "velocity": velocity_key}
     if obstacle_position_key is not None:
@@ -194,7 +210,17 @@ def make_safety_module(
                 "neighbour_velocity": neighbour_velocity_key}
     in_keys.update({name: key for name, key in optional.items() if key is not None})
     group = _group(action_key)
-    out_keys = [out_action_key or action_key] + [(*group, name) for name in DIAGNOSTICS]
+    return in_keys, [out_action_key or action_key] + [(*group, name) for name in DIAGNOSTICS]
+
+
+def make_safety_module(safety_filter: CBFSafetyFilter, **keys: NestedKey | None
+                       ) -> TensorDictModule:
+    """The filter as a ``TensorDictModule`` reading and writing the keys of
+    :func:`filter_keys` (its keyword arguments).
+
+    Differentiable: put it after an actor to train through the safety layer.
+    """
+    in_keys, out_keys = filter_keys(**keys)
     return TensorDictModule(safety_filter, in_keys=in_keys, out_keys=out_keys)
 
 
@@ -211,7 +237,7 @@ class CBFShield(Transform):
         safety_filter: the :class:`CBFSafetyFilter`.
         action_key: the action to rewrite.
         state_keys: where the safety state lives, the keyword arguments of
-            :func:`make_safety_module` (``position_key``, ``velocity_key``,
+            :func:`filter_keys` (``position_key``, ``velocity_key``,
             ``obstacle_position_key``, ``obstacle_radius_key``, ``neighbour_acceleration_key``,
             ``noncooperative_key``, ``neighbour_position_key``, ``neighbour_velocity_key``).
     """
@@ -230,7 +256,11 @@ class CBFShield(Transform):
         self.nominal_key, self.applied_key = (*group, "shield_nominal_action"), \
             (*group, "shield_action")
         self.diagnostic_keys = [(*group, name) for name in DIAGNOSTICS]
-        self.module = make_safety_module(safety_filter, action_key, **state_keys)
+        self.safety_filter = safety_filter
+        # the filter is called directly, not through make_safety_module's TensorDictModule: that
+        # writes each output through ``TensorDict.from_any``, which looks pandas up on the
+        # filesystem every time (~35 us an output, 0.2 ms a step)
+        self.filter_in_keys, self.filter_out_keys = filter_keys(action_key, **state_keys)
 
     @property
     def recorded_keys(self) -> Sequence[NestedKey]:
@@ -239,7 +269,10 @@ class CBFShield(Transform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.nominal_key, tensordict.get(self.action_key))
         with torch.no_grad():
-            self.module(tensordict)
+            outputs = self.safety_filter(**{name: tensordict.get(key)
+                                            for name, key in self.filter_in_keys.items()})
+        for key, value in zip(self.filter_out_keys, outputs, strict=True):
+            tensordict.set(key, value)
         return tensordict.set(self.applied_key, tensordict.get(self.action_key))
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
