@@ -202,10 +202,11 @@ def _step_rate(env, steps: int, repeats: int, agents: int) -> float:
 
 def _vmas_env(num_envs: int, n_agents: int):
     """VMAS ``navigation`` through TorchRL's ``VmasEnv``: the closest scenario (holonomic point
-    agents, a goal each, agent-agent collisions; its 12-ray LiDAR is part of its step)."""
+    agents, a goal each, agent-agent collisions; its 12-ray LiDAR is part of its step), with
+    ``PatrolEnv``'s episode length so that both reset as often."""
     from torchrl.envs.libs.vmas import VmasEnv
     return VmasEnv("navigation", num_envs=num_envs, n_agents=n_agents, continuous_actions=True,
-                   max_steps=None, seed=0)
+                   max_steps=PatrolConfig().max_steps, seed=0)
 
 
 def bench_env(sizes: list[int], steps: int, repeats: int) -> list[dict]:

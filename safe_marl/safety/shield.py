@@ -116,13 +116,16 @@ class CBFSafetyFilter(nn.Module):
         unroll = self.compile and unrolls(weight.shape[0], d, self.bound)
         fields = solve(*prepared, dtype, unroll)
         sol = finish(fields, prepared, len(weight), weight)  # repairs what the pass flagged
-        correction, intervened = _corrections(prepared[0], sol.action)
+        nominal = prepared[0]  # the bounded nominal actions, [d, N]
+        # component-first norms: over a trailing dimension of 2 one takes ~0.2 ms at 8,192
+        correction = norm(sol.action.T - nominal)
+        intervened = correction > 1e-6 * (1 + norm(nominal))
 
         def per_agent(x: Tensor) -> Tensor:  # [n * envs, ...] agent-major -> [*B, n, ...]
             return x.view(n, envs, *x.shape[1:]).transpose(0, 1).reshape(*batch, n, -1)
 
-        return (per_agent(sol.action).to(action.dtype), per_agent(intervened).bool(),
-                per_agent(correction), per_agent(sol.infeasible).bool(),
+        return (per_agent(sol.action).to(action.dtype), per_agent(intervened),
+                per_agent(correction.detach().float()), per_agent(sol.infeasible),
                 per_agent(sol.active_rows), per_agent(out_of_domain.flatten()))
 
 
@@ -140,14 +143,6 @@ def _prepared_instances(
         noncooperative, neighbour_position, neighbour_velocity, shield, dtype)
     radius = u.new_full(u.shape[1:], shield.a_max)
     return prepare_instances(u, A, b, None, radius, shield.bound), weight, out_of_domain
-
-
-def _corrections(u: Tensor, action: Tensor) -> tuple[Tensor, Tensor]:
-    """``||u_safe - u_nominal||`` (float32) and whether the shield intervened (int32: compiled,
-    bools are stored element by element, see :mod:`~safe_marl.safety.components`), ``[N]``, of
-    nominal actions ``u`` ``[d, N]`` and safe ones ``action`` ``[N, d]``."""
-    correction = norm(action.T - u)  # component-first: over a trailing dimension of 2 a norm
-    return correction.detach().float(), (correction > 1e-6 * (1 + norm(u))).int()  # took 0.2 ms
 
 
 def _qp_instances(
