@@ -594,15 +594,15 @@ def test_least_violation_candidates_match_bisection(d: int, bound: str, k: int) 
     weight = torch.where(torch.rand(k, M, generator=gen) < 0.5, 1.0, 0.1).to(F64)
     u, A, b, radius = qp.prepare_instances(u, A, b, None, torch.ones(M, dtype=F64), bound)
     lin = torch.cat([weight, weight.new_zeros(A.shape[1] - k, M)])
-    _, _, empty, t = qp._least_violation(u, A, b, radius, lin, 1 << 20)
-    fine = qp._tolerance(u, radius, qp._TOL[F64] * 1e-3)
+    _, _, empty, t, missed, fine = qp._least_violation(u, A, b, radius, lin, 1 << 20,
+                                                       bound == "norm")
     e = empty.nonzero().squeeze(-1)
-    assert len(e) > M / 2
+    assert len(e) > M / 2 and not missed.any()
     start = ((-b[:, e]).clamp_min(0) / torch.where(lin[:, e] > 0, lin[:, e], 1)).amax(0) + 1e-9
     bisected = qp._bisect_violation(A[..., e], b[:, e], radius[e], lin[:, e], fine[e], start)
     torch.testing.assert_close(t[e] - 2 * fine[e], bisected, rtol=0, atol=1e-9)
     bound_t = qp._violation_bound(A, b, radius, lin, qp._tolerance(u, radius, qp._TOL[F64]),
-                                  1 << 20)
+                                  1 << 20, bound == "norm")
     torch.testing.assert_close(bound_t[e] + 2 * fine[e], t[e], rtol=0, atol=0)
 
 

@@ -35,6 +35,7 @@ Such instances are flagged; the result is always finite.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -378,10 +379,11 @@ def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, s
     return ok
 
 
-def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor) -> Tensor:
+def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor, ball: bool) -> Tensor:
     """Candidate points ``[M, C, d]`` for the least-violation problem ``min t`` s.t.
     ``A u <= b + t lin, ||u|| <= radius`` (:func:`_least_violation`; natural layout: ``A``
-    ``[M, k, d]`` unit rows, ``b``, ``lin`` ``[M, k]``, the unrelaxed rows, ``lin = 0``, last).
+    ``[M, k, d]`` unit rows, ``b``, ``lin`` ``[M, k]``, the unrelaxed rows, ``lin = 0``, last;
+    ``ball``: the bound is the norm's, not the box's rows).
 
     It is a linear program in ``(u, t)`` with the ball, so some optimum is an extreme point of
     the optimal set: either a vertex where ``d + 1`` rows are active, the relaxed ones at the
@@ -396,11 +398,11 @@ def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor) -> Tens
     """
     M, k, d = A.shape
     points = [A.new_zeros(M, 1, d)]
-    on_ball = bool(torch.isfinite(radius).all())  # the norm bound; the box has only rows
     for m in range(1, min(k, d + 1) + 1):
-        if m <= d and not on_ball:
+        if m <= d and not ball:
             continue
-        S = torch.combinations(torch.arange(k, device=A.device), m)  # [C, m]
+        # [C, m], a constant under torch.compile
+        S = torch.tensor(list(itertools.combinations(range(k), m)), device=A.device)
         a0, b0, w0 = A[:, S[:, 0]], b[:, S[:, 0]], lin[:, S[:, 0]]  # [M, C, d], [M, C]
         a_j, b_j, w_j = A[:, S[:, 1:]], b[:, S[:, 1:]], lin[:, S[:, 1:]]
         E = w0[..., None, None] * a_j - w_j.unsqueeze(-1) * a0.unsqueeze(2)  # [M, C, m-1, d]
@@ -434,7 +436,7 @@ def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor) -> Tens
 
 
 def _violation_bound(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Tensor,
-                     chunk_size: int) -> Tensor:
+                     chunk_size: int, ball: bool = True) -> Tensor:
     """``t`` ``[M]`` at the best of :func:`_violation_points` (component-first ``A`` ``[d, k,
     M]``, ``b``, ``lin`` ``[k, M]``): an upper bound on the least violation, equal to it unless
     the optimum is degenerate. A point is first brought into the ball; it counts if it satisfies
@@ -450,7 +452,7 @@ def _violation_bound(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Ten
     step = max(1, chunk_size // (points * k))  # the [M, points, k] row values bound the memory
     for i in range(0, M, step):
         part = slice(i, i + step)
-        u = _violation_points(A_n[part], b_n[part], lin_n[part], radius[part])
+        u = _violation_points(A_n[part], b_n[part], lin_n[part], radius[part], ball)
         u = u * (radius[part, None, None] / u.norm(dim=-1, keepdim=True)).clamp(max=1)
         excess = u @ A_n[part].mT - b_n[part].unsqueeze(1)  # [M, C, k]
         t = torch.where(relaxed[part, None], excess / scale[part, None], -math.inf).amax(-1)
@@ -494,7 +496,8 @@ def _relaxed_search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Te
 
 
 def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor,
-                     chunk_size: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                     chunk_size: int, ball: bool = True
+                     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Search prepared float64 instances (no autograd) and relax the empty ones by the least
     violation: the smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is
     feasible (``lin`` ``[k, M]``: each row's relaxation weight, > 0 on the linear rows, 0 on the
@@ -502,22 +505,21 @@ def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: T
 
     ``t`` comes from :func:`_violation_bound`, certified by one more feasibility test: the set
     must be empty at ``t - delta``. The search at ``t = 0``, the relaxed search and that test run
-    as one batched :func:`_project` call (eager, this path is dispatch-bound); instances the test
-    rejects (degenerate optima) are bisected.
+    as one batched :func:`_project` call. No data-dependent step, so that it compiles: instances
+    the test rejects (degenerate optima) are flagged for :func:`_bisected`.
 
     Returns the active sets ``[d, M]`` and sphere flags of the (relaxed) projection, whether the
-    unrelaxed set was empty, and ``t`` (0 for the others), all ``[M]`` but the sets.
+    unrelaxed set was empty, ``t`` (0 for the others), the flags and the fine tolerance, ``[M]``.
     """
     tol = _tolerance(u_hat, radius, _TOL[torch.float64])
     # finer tolerance for the relaxed set: a sliver, its projection ill-conditioned
     fine = _tolerance(u_hat, radius, _TOL[torch.float64] * 1e-3)
-    hi = _violation_bound(A, b, radius, lin, tol, chunk_size)
+    hi = _violation_bound(A, b, radius, lin, tol, chunk_size, ball)
     # the feasibility test accepts sets empty by up to its tolerance, so a t that undercuts the
     # least violation by that much may pass: two tolerances more make the relaxed set non-empty
     # with interior (the final search always finds its projection); delta is well past it
     relaxed = torch.where(lin > 0, lin, math.inf).amin(0)
     delta = 4 * fine / relaxed.clamp_max(1)
-
     sets, sphere, found = _relaxed_search(u_hat, A, b, radius, lin,
                                           torch.stack([torch.zeros_like(hi), hi + 2 * fine,
                                                        hi - delta]),
@@ -526,16 +528,41 @@ def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: T
     t = torch.where(empty, hi + 2 * fine, 0)
     sets, sphere = torch.where(empty, sets[:, 1], sets[:, 0]), torch.where(empty, sphere[1],
                                                                             sphere[0])
-    missed = (empty & found[2]).nonzero().squeeze(-1)
+    return sets, sphere, empty, t, empty & found[2], fine
+
+
+def _bisected(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, hi: Tensor,
+              fine: Tensor, chunk_size: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The relaxation ``t`` ``[M]`` of the instances :func:`_least_violation` flagged, by
+    bisection on ``[0, hi]``, and their relaxed projections' active sets and sphere flags."""
+    t, sets, sphere = torch.empty_like(hi), hi.new_empty(len(A), len(hi), dtype=torch.long), \
+        torch.empty_like(hi, dtype=torch.bool)
     per_part = max(1, _chunk_instances(chunk_size, A.shape[1], len(A)) // _SECTIONS)  # sections
-    for part in missed.split(per_part) if len(missed) else ():  # multiply the memory
+    for part in torch.arange(len(hi)).split(per_part):  # multiply the memory
         t[part] = _bisect_violation(A[..., part], b[:, part], radius[part], lin[:, part],
                                     fine[part], hi[part]) + 2 * fine[part]
         part_sets, part_sphere, _ = _relaxed_search(
             u_hat[:, part], A[..., part], b[:, part], radius[part], lin[:, part],
             t[part].unsqueeze(0), fine[part].unsqueeze(0))
         sets[:, part], sphere[part] = part_sets[:, 0], part_sphere[0]
-    return sets, sphere, empty, t
+    return t, sets, sphere
+
+
+#: instances per compiled repair call (:func:`finish`), padded: one graph for any count
+_REPAIR_BUCKET = 16
+
+
+def _repair(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, chunk_size: int,
+            ball: bool) -> tuple[Tensor, ...]:
+    """Prepared float64 instances solved again: :func:`_least_violation`, then the closed form
+    of the (relaxed) projection (differentiable). One graph under ``compile``. Returns the
+    solution ``[d, M]``, whether the set was empty, the active rows, the sphere flags, ``t``,
+    and (for :func:`_bisected`) which ``t`` the certificate rejected and the fine tolerance."""
+    with torch.no_grad():
+        sets, sphere, empty, t, missed, fine = _least_violation(
+            *(x.detach() for x in (u_hat, A, b, radius)), lin, chunk_size, ball)
+    u = _closed_form(u_hat, A, b + t * lin, radius, sets, sphere)
+    return u, empty, sets, sphere, t, missed, fine
 
 
 def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None,
@@ -696,7 +723,7 @@ def solve_components(
                       else (prepare_instances, batch_pass))
     prepared = prepare(u_hat, A, b, row_mask, radius, bound)
     fields = solve(*prepared, u_hat.dtype, unroll=compile and unrolls(A.shape[1], len(A), bound))
-    return finish(fields, prepared, A.shape[1], relax_weight, chunk_size)
+    return finish(fields, prepared, A.shape[1], relax_weight, chunk_size, compile)
 
 
 def unrolls(rows: int, d: int, bound: str) -> bool:
@@ -706,29 +733,43 @@ def unrolls(rows: int, d: int, bound: str) -> bool:
 
 def finish(
     fields: Sequence[Tensor], prepared: Sequence[Tensor], k_lin: int,
-    relax_weight: Tensor | None = None, chunk_size: int = 1 << 20,
+    relax_weight: Tensor | None = None, chunk_size: int = 1 << 20, compile: bool = False,
 ) -> QPSolution:
     """The :class:`QPSolution` of a pass (:func:`batch_pass`'s ``fields``) over ``prepared``
     instances (:func:`prepare_instances`) of ``k_lin`` linear rows (the box's follow), with the
-    instances it flagged solved again eagerly (``relax_weight`` as in
-    :func:`solve_components`)."""
+    instances it flagged solved again (``relax_weight`` as in :func:`solve_components`): a few,
+    a count new at every call, so eager, or ``compile``d for buckets of
+    :data:`_REPAIR_BUCKET` (padded; eager, these ~300 small operations took ~2.9 ms for one
+    instance)."""
     action, infeasible, active_rows, norm_active, relaxation, repair = fields
     infeasible, norm_active = infeasible.bool(), norm_active.bool()
     fix = repair.nonzero().squeeze(-1)
-    if len(fix):  # few instances, a count new at every call: eager, not one more compile
-        # searched again in float64, and the empty ones relaxed first (least violation)
-        u_f, A_f, b_f, r_f = (x[..., fix] for x in prepared)
-        k = A_f.shape[1]
+    if not len(fix):
+        return QPSolution(action, infeasible, active_rows, norm_active, relaxation)
+    bucket = _REPAIR_BUCKET if compile else len(fix)
+    rows = torch.cat([fix, fix[-1:].expand(-len(fix) % bucket)])  # whole buckets
+    k = prepared[1].shape[1]
+    weight = (prepared[2].new_ones(k_lin, len(rows)) if relax_weight is None
+              else relax_weight.detach().to(prepared[2].dtype)[:, rows])
+    lin = torch.cat([weight, weight.new_zeros(k - k_lin, len(rows))])  # 0 on the box rows
+    run = compiled(_repair) if compile else _repair
+    parts = [run(*(x[..., part] for x in prepared), lin[:, i:i + bucket], chunk_size, k == k_lin)
+             for i, part in zip(range(0, len(rows), bucket), rows.split(bucket), strict=True)]
+    u, empty, sets, on_sphere, relax, missed, fine = (
+        (torch.cat([p[j] for p in parts], -1) if len(parts) > 1 else parts[0][j])[..., :len(fix)]
+        for j in range(7))
+    lin = lin[:, :len(fix)]
+    redo = missed.nonzero().squeeze(-1)
+    if len(redo):  # degenerate optima: bisected (rare)
+        x = [p[..., fix[redo]] for p in prepared]
         with torch.no_grad():
-            weight = (b_f.new_ones(k_lin, len(fix)) if relax_weight is None
-                      else relax_weight.detach().to(b_f.dtype)[:, fix])
-            lin = torch.cat([weight, weight.new_zeros(k - k_lin, len(fix))])  # 0 on the box
-            sets, on_sphere, empty, relax = _least_violation(
-                *(t.detach() for t in (u_f, A_f, b_f, r_f)), lin, chunk_size)
-        u_f = _closed_form(u_f, A_f, b_f + relax * lin, r_f, sets, on_sphere)
-        action = action.index_copy(0, fix, u_f.T.to(action.dtype))
-        infeasible = infeasible.index_copy(0, fix, empty)
-        active_rows = active_rows.index_copy(0, fix, (sets < k).sum(0))
-        norm_active = norm_active.index_copy(0, fix, on_sphere)
-        relaxation = relaxation.index_copy(0, fix, relax.to(relaxation.dtype))
+            relax[redo], sets[:, redo], on_sphere[redo] = _bisected(
+                *(t.detach() for t in x), lin[:, redo], relax[redo], fine[redo], chunk_size)
+        u = u.index_copy(1, redo, _closed_form(x[0], x[1], x[2] + relax[redo] * lin[:, redo],
+                                               x[3], sets[:, redo], on_sphere[redo]))
+    action = action.index_copy(0, fix, u.T.to(action.dtype))
+    infeasible = infeasible.index_copy(0, fix, empty)
+    active_rows = active_rows.index_copy(0, fix, (sets < k).sum(0))
+    norm_active = norm_active.index_copy(0, fix, on_sphere)
+    relaxation = relaxation.index_copy(0, fix, relax.to(relaxation.dtype))
     return QPSolution(action, infeasible, active_rows, norm_active, relaxation)

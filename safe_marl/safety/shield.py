@@ -115,7 +115,8 @@ class CBFSafetyFilter(nn.Module):
         prepared, weight, out_of_domain = instances(*flat, self, dtype)
         unroll = self.compile and unrolls(weight.shape[0], d, self.bound)
         fields = solve(*prepared, dtype, unroll)
-        sol = finish(fields, prepared, len(weight), weight)  # repairs what the pass flagged
+        # repairs what the pass flagged
+        sol = finish(fields, prepared, len(weight), weight, compile=self.compile)
         nominal = prepared[0]  # the bounded nominal actions, [d, N]
         # component-first norms: over a trailing dimension of 2 one takes ~0.2 ms at 8,192
         correction = norm(sol.action.T - nominal)
