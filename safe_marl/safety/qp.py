@@ -535,8 +535,8 @@ def _bisected(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, 
               fine: Tensor, chunk_size: int) -> tuple[Tensor, Tensor, Tensor]:
     """The relaxation ``t`` ``[M]`` of the instances :func:`_least_violation` flagged, by
     bisection on ``[0, hi]``, and their relaxed projections' active sets and sphere flags."""
-    t, sets, sphere = torch.empty_like(hi), hi.new_empty(len(A), len(hi), dtype=torch.long), \
-        torch.empty_like(hi, dtype=torch.bool)
+    t, sphere = torch.empty_like(hi), torch.empty_like(hi, dtype=torch.bool)
+    sets = hi.new_empty(len(A), len(hi), dtype=torch.long)
     per_part = max(1, _chunk_instances(chunk_size, A.shape[1], len(A)) // _SECTIONS)  # sections
     for part in torch.arange(len(hi)).split(per_part):  # multiply the memory
         t[part] = _bisect_violation(A[..., part], b[:, part], radius[part], lin[:, part],
@@ -597,10 +597,9 @@ def batch_pass(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.
     """The pass over the whole prepared batch (:func:`prepare_instances`), searched in
     ``dtype``, one graph under ``solve_safety_qp(compile=True)``: :class:`QPSolution`'s fields
     flattened to ``[N, d]`` and ``[N]`` (the action differentiable, in ``dtype``; relaxation 0)
-    and which
-    instances need the eager repair (an empty set, or a float32 active set that fails the
-    float64 certificate). Flags are int32: inductor stores bool tensors element by element
-    (an [8, 8192] bool output took 0.9 ms, an int32 one 0.02 ms)."""
+    and which instances need the repair (an empty set, or a float32 active set that fails the
+    float64 certificate, :func:`finish`). Flags are int32: inductor stores bool tensors element
+    by element (an [8, 8192] bool output took 0.9 ms, an int32 one 0.02 ms)."""
     with torch.no_grad():
         x = [t.detach() for t in (u_c, A_c, b_c, r_c)]
         # minimal interference: a nominal action that satisfies everything is returned as is
@@ -756,8 +755,7 @@ def finish(
     parts = [run(*(x[..., part] for x in prepared), lin[:, i:i + bucket], chunk_size, k == k_lin)
              for i, part in zip(range(0, len(rows), bucket), rows.split(bucket), strict=True)]
     u, empty, sets, on_sphere, relax, missed, fine = (
-        (torch.cat([p[j] for p in parts], -1) if len(parts) > 1 else parts[0][j])[..., :len(fix)]
-        for j in range(7))
+        torch.cat(field, -1)[..., :len(fix)] for field in zip(*parts, strict=True))
     lin = lin[:, :len(fix)]
     redo = missed.nonzero().squeeze(-1)
     if len(redo):  # degenerate optima: bisected (rare)
