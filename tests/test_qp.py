@@ -574,7 +574,7 @@ def test_degenerate_least_violation_is_bisected() -> None:
     b = torch.tensor([-1.0, -1.5], dtype=F64)
     radius, lin = torch.full((1,), 2.0, dtype=F64), torch.ones(2, 1, dtype=F64)
     bound = qp._violation_bound(A.T.unsqueeze(-1), b.unsqueeze(-1), radius, lin,
-                                torch.full((1,), 1e-9, dtype=F64), 1 << 20)
+                                torch.full((1,), 1e-9, dtype=F64), 1 << 20, True)
     assert float(bound) == pytest.approx(1.5)
     sol = solve_safety_qp(torch.tensor([0.0, 0.3, 0.0], dtype=F64), A, b, a_max=2.0)
     assert sol.infeasible

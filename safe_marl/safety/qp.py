@@ -436,7 +436,7 @@ def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor, ball: b
 
 
 def _violation_bound(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Tensor,
-                     chunk_size: int, ball: bool = True) -> Tensor:
+                     chunk_size: int, ball: bool) -> Tensor:
     """``t`` ``[M]`` at the best of :func:`_violation_points` (component-first ``A`` ``[d, k,
     M]``, ``b``, ``lin`` ``[k, M]``): an upper bound on the least violation, equal to it unless
     the optimum is degenerate. A point is first brought into the ball; it counts if it satisfies
@@ -496,7 +496,7 @@ def _relaxed_search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Te
 
 
 def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor,
-                     chunk_size: int, ball: bool = True
+                     chunk_size: int, ball: bool
                      ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Search prepared float64 instances (no autograd) and relax the empty ones by the least
     violation: the smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is
