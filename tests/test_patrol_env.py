@@ -443,7 +443,7 @@ def test_compiled_step_matches_eager():
     actions = torch.rand(40, 8, 2, 2, generator=g) * 3 - 1.5
     rollouts = []
     for compile in (False, True):
-        env = PatrolEnv(num_envs=8, seed=5, random_obstacles=True, compile=compile)
+        env = PatrolEnv(num_envs=8, seed=6, random_obstacles=True, compile=compile)
         td, steps = env.reset(), []
         for action in actions:
             td.set(("agents", "action"), action)

@@ -6,10 +6,16 @@ tensors; the constants come in as arguments (from :class:`~safe_marl.envs.config
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
+from safe_marl.components import from_components, to_components
 from safe_marl.envs.physics import off_diagonal
+
+#: candidate points drawn per round of :func:`_place_discs`
+_DRAWS_AT_ONCE = 16
 
 
 def patrol_reward(
@@ -105,26 +111,28 @@ def local_observation(
     obstacle: relative position, radius, visible flag. Entities whose gap exceeds
     ``sensing_radius`` are zeroed (padded) and their flag is 0 (masked).
     """
-    n = position.shape[-2]
     batch = position.shape[:-2]
-    state = torch.cat([position, velocity], -1)
-    # [*B, n, n - 1, 2d]: relative position and velocity of every other agent
-    rel = off_diagonal(state.unsqueeze(-3) - state.unsqueeze(-2), features=1)
-    seen_agents = (off_diagonal(gap_agents) <= sensing_radius).unsqueeze(-1).to(position.dtype)
-    agent_part = torch.cat([rel * seen_agents, seen_agents], -1)
-
-    obs_rel = obstacle_position.unsqueeze(-3) - position.unsqueeze(-2)
-    obs_r = obstacle_radius.unsqueeze(-2).expand(obs_rel.shape[:-1]).unsqueeze(-1)
-    seen_obstacles = (gap_obstacles <= sensing_radius).unsqueeze(-1).to(position.dtype)
-    obstacle_part = torch.cat([obs_rel, obs_r], -1) * seen_obstacles
-    obstacle_part = torch.cat([obstacle_part, seen_obstacles], -1)
-
-    own = torch.cat(
-        [position, velocity, target - position,
-         is_checkin_agent.to(position.dtype).expand(*batch, n).unsqueeze(-1)],
-        -1,
-    )
-    return torch.cat([own, agent_part.flatten(-2), obstacle_part.flatten(-2)], -1)
+    # feature-first [F, n, *B] (see safe_marl.components): every slice is a contiguous block;
+    # the observation is returned as a batch-innermost view
+    p, v, goal = (to_components(x, 2) for x in (position, velocity, target))  # [d, n, *B]
+    obstacles, radius = to_components(obstacle_position, 2), to_components(obstacle_radius, 1)
+    n, trailing = p.shape[1], len(batch)
+    role = is_checkin_agent.to(p.dtype).view(1, n, *[1] * trailing).expand(1, *p.shape[1:])
+    own = torch.cat([p, v, goal - p, role])
+    # [2d, n, n - 1, *B]: relative position and velocity of every other agent
+    state = torch.cat([p, v])
+    rel = off_diagonal(state.unsqueeze(1) - state.unsqueeze(2), features=trailing)
+    seen_agents = off_diagonal(gap_agents.movedim((-2, -1), (0, 1)) <= sensing_radius,
+                               features=trailing).to(p.dtype).unsqueeze(0)  # [1, n, n - 1, *B]
+    agent_part = torch.cat([rel * seen_agents, seen_agents])
+    obstacle_rel = obstacles.unsqueeze(1) - p.unsqueeze(2)  # [d, n, m, *B]
+    seen_obstacles = (gap_obstacles.movedim((-2, -1), (0, 1)) <= sensing_radius).to(p.dtype)
+    seen_obstacles = seen_obstacles.unsqueeze(0)  # [1, n, m, *B]
+    obstacle_part = torch.cat([obstacle_rel, radius.expand_as(seen_obstacles)])
+    obstacle_part = torch.cat([obstacle_part * seen_obstacles, seen_obstacles])
+    # entity-major features: [c, n, k, *B] -> [k c, n, *B]
+    parts = [x.movedim(2, 0).flatten(0, 1) for x in (agent_part, obstacle_part)]
+    return from_components(torch.cat([own, *parts]), 2)
 
 
 def sample_clear_points(
@@ -141,7 +149,8 @@ def sample_clear_points(
 ) -> Tensor:
     """Place ``count`` discs per batch element, uniformly, all gaps greater than ``clearance``.
 
-    Discs are placed one after the other by batched rejection sampling (``tries`` draws each):
+    Discs are placed one after the other by batched rejection sampling (up to ``tries`` draws
+    each, rounded up to whole rounds of :data:`_DRAWS_AT_ONCE`):
     each new disc must clear the walls, the ``blockers`` (``[batch, k, d]`` centres,
     ``[batch, k]`` radii; ``k`` may be 0) and the discs already placed. A batch element that
     reaches a dead end starts over, up to ``restarts`` times.
@@ -178,22 +187,38 @@ def _place_discs(
     generator: torch.Generator, count: int, radius: float, clearance: float, limit: float,
     placed_p: Tensor, placed_r: Tensor, tries: int,
 ) -> tuple[Tensor, Tensor]:
-    """One sequential placement attempt; returns the discs and which batch elements succeeded."""
+    """One sequential placement attempt; returns the discs and which batch elements succeeded.
+
+    Each disc takes the first clear one of up to ``tries`` uniform draws, drawn
+    :data:`_DRAWS_AT_ONCE` at a time (still uniform on the clear region). The gaps are computed
+    per placed disc and component on ``[batch, draws]`` blocks: as ``[batch, draws, k, d]``
+    broadcasts these small eager operations ran over 2 to 5 trailing elements at a time, ~1.2 ms
+    for 400 envs' new waypoints."""
     batch, _, d = placed_p.shape
     first = placed_p.shape[-2]
+    # [k, d] lists of [batch, 1] columns and [k] radii, to broadcast against [batch, draws]
+    placed = [list(p.unsqueeze(-1).unbind(-2)) for p in placed_p.unbind(-2)]
+    radii = list(placed_r.unsqueeze(-1).unbind(-2))
     ok = torch.ones(batch, dtype=torch.bool, device=placed_p.device)
     for _ in range(count):
-        point = placed_p.new_zeros(batch, d)
+        point = placed_p.new_zeros(d, batch, 1)
         todo = torch.ones_like(ok)
-        for _ in range(tries):
-            draw = torch.rand(batch, d, generator=generator, device=placed_p.device,
-                              dtype=placed_p.dtype)
-            point = torch.where(todo.unsqueeze(-1), (draw * 2 - 1) * limit, point)
-            gap = (point.unsqueeze(-2) - placed_p).norm(dim=-1) - placed_r - radius
-            todo = (gap <= clearance).any(-1)
+        for _ in range(math.ceil(tries / _DRAWS_AT_ONCE)):
+            draw = torch.rand(d, batch, _DRAWS_AT_ONCE, generator=generator,
+                              device=placed_p.device, dtype=placed_p.dtype)
+            candidates = (draw * 2 - 1) * limit
+            clear = torch.ones_like(draw[0], dtype=torch.bool)
+            for p, r in zip(placed, radii, strict=True):
+                centre = sum((c - x) ** 2 for c, x in zip(candidates, p, strict=True)).sqrt()
+                clear &= centre - r - radius > clearance
+            first_clear = clear.int().argmax(-1, keepdim=True)
+            found = todo & clear.any(-1)
+            pick = candidates.gather(2, first_clear.expand(d, batch, 1))
+            point = torch.where(found.unsqueeze(-1), pick, point)
+            todo = todo & ~found
             if not todo.any():
                 break
         ok &= ~todo
-        placed_p = torch.cat([placed_p, point.unsqueeze(-2)], -2)
-        placed_r = torch.cat([placed_r, placed_r.new_full((batch, 1), radius)], -1)
-    return placed_p[:, first:], ok
+        placed.append(list(point))
+        radii.append(placed_r.new_full((batch, 1), radius))
+    return torch.stack([torch.cat(p, -1) for p in placed[first:]], -2), ok

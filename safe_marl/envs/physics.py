@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from safe_marl.components import from_components
+
 
 def clip_to_norm(action: Tensor, a_max: float) -> Tensor:
     """Scale every action radially onto the ball ``||a||_2 <= a_max`` (the paper's bound).
@@ -89,11 +91,14 @@ def violations(
 
     Returns per-agent flags ``(agent, obstacle, wall)``, each ``[*B, n]``, and the number of
     violating pairs ``[*B]``: each unordered agent pair counts once (never an agent with itself),
-    each agent-obstacle and agent-wall pair once.
+    each agent-obstacle and agent-wall pair once. Reduced pairs-first (``[n, k, *B]``, outputs
+    batch-innermost, see :mod:`safe_marl.components`).
     """
-    close_agents = gap_agents <= d_s
-    close_obstacles = gap_obstacles <= d_s
-    close_walls = gap_walls <= d_s
-    agent_pairs = torch.triu(close_agents, diagonal=1).sum((-1, -2))
-    pairs = agent_pairs + close_obstacles.sum((-1, -2)) + close_walls.sum((-1, -2))
-    return close_agents.any(-1), close_obstacles.any(-1), close_walls.any(-1), pairs
+    pairs_first = [g.movedim((-2, -1), (0, 1)) for g in (gap_agents, gap_obstacles, gap_walls)]
+    # 0/1 as integers: inductor reduces bool tensors element by element
+    close = [torch.where(g <= d_s, 1, 0) for g in pairs_first]
+    n = gap_agents.shape[-1]
+    above_diagonal = torch.ones(n, n, dtype=torch.bool, device=gap_agents.device).triu(1)
+    unordered = torch.where(above_diagonal.view(n, n, *[1] * (gap_agents.dim() - 2)), close[0], 0)
+    pairs = unordered.sum((0, 1)) + close[1].sum((0, 1)) + close[2].sum((0, 1))
+    return *(from_components(c.sum(1) > 0, 1) for c in close), pairs

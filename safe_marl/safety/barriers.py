@@ -20,7 +20,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from safe_marl.safety.components import dot, norm
+from safe_marl.components import dot, norm
 
 #: minimal ``n - D`` (and wall ``g - d_s``) treated as inside the barrier's domain
 DOMAIN_EPS = 1e-6

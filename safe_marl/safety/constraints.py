@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from safe_marl.components import from_components, norm, to_components
 from safe_marl.envs.physics import off_diagonal
 from safe_marl.safety.barriers import noncooperative_barrier, pair_barrier, wall_barrier
-from safe_marl.safety.components import from_components, norm, to_components
 
 
 @dataclass

@@ -44,7 +44,7 @@ import torch
 from torch import Tensor
 
 from safe_marl.compiling import compiled
-from safe_marl.safety.components import dot
+from safe_marl.components import dot
 
 #: feasibility tolerance on normalised rows, relative to ``1 + ||u_hat|| + a_max``
 _TOL = {torch.float64: 1e-9, torch.float32: 2e-5}

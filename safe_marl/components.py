@@ -1,4 +1,4 @@
-"""Component-first vector helpers shared by the barrier rows and the QP.
+"""Component-first vector helpers shared by the env, the barrier rows and the QP.
 
 Vectors are ``[d, ...]`` (the component dimension first, batch dimensions last): every operation
 is then elementwise on large contiguous blocks, which is several times faster on CPU than tiny
@@ -39,3 +39,10 @@ def from_components(x: Tensor, leading: int) -> Tensor:
     """Inverse of :func:`to_components`: ``[*L, *B]`` with ``leading`` dimensions ``L`` as
     ``[*B, *reversed(L)]`` (a view)."""
     return x.permute(*range(leading, x.dim()), *reversed(range(leading)))
+
+
+def component_first(x: Tensor, trailing: int) -> Tensor:
+    """``x`` ``[*B, *T]`` with its shape and values, laid out batch-innermost in memory: a view
+    of a contiguous :func:`to_components` copy. The env keeps its state this way, so that
+    compiled code reading it through :func:`to_components` loads contiguous blocks."""
+    return from_components(to_components(x, trailing).contiguous(), trailing)
