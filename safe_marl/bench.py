@@ -183,10 +183,10 @@ def bench_shield(batches: list[int], row_counts: list[int], dtypes: list[torch.d
 # 2. environment
 
 
-def _step_rate(env, steps: int, repeats: int, agents: int) -> float:
-    """Agent-steps per second of a rollout as a collector runs it: ``step_and_maybe_reset``
-    with fresh uniform random actions every step (drawn beforehand, not timed), episodes
-    ending and resetting as they do."""
+def _rollout(env, steps: int) -> Callable[[], None]:
+    """``steps`` of a rollout as a collector runs it: ``step_and_maybe_reset`` with fresh
+    uniform random actions every step (drawn beforehand, not timed), episodes ending and
+    resetting as they do."""
     actions = [env.full_action_spec.rand() for _ in range(8)]
     state = [env.reset()]
 
@@ -197,7 +197,21 @@ def _step_rate(env, steps: int, repeats: int, agents: int) -> float:
             _, td = env.step_and_maybe_reset(td)
         state[0] = td
 
-    return env.batch_size.numel() * agents * steps / median_seconds(run, repeats)
+    return run
+
+
+def _step_rates(envs: dict[str, object], steps: int, repeats: int, agents: int,
+                rounds: int = 3) -> dict[str, float]:
+    """Agent-steps per second of each env's :func:`_rollout`: the median of ``rounds``
+    interleaved rounds, each timing every env in turn (:func:`median_seconds`), so that a slow
+    spell of the machine hits all of them, not the one measured during it."""
+    runs = {name: _rollout(env, steps) for name, env in envs.items()}
+    seconds: dict[str, list[float]] = {name: [] for name in envs}
+    for _ in range(rounds):
+        for name, run in runs.items():
+            seconds[name].append(median_seconds(run, repeats))
+    return {name: envs[name].batch_size.numel() * agents * steps / statistics.median(times)
+            for name, times in seconds.items()}
 
 
 def _vmas_env(num_envs: int, n_agents: int):
@@ -211,22 +225,22 @@ def _vmas_env(num_envs: int, n_agents: int):
 
 def bench_env(sizes: list[int], steps: int, repeats: int) -> list[dict]:
     """``PatrolEnv`` (2 agents, 3 obstacles) alone and with ``CBFShield``, eager and compiled
-    (``env.compile``, ``shield.compile``), and VMAS navigation (2 agents), at each env count."""
+    (``env.compile``, ``shield.compile``), and VMAS navigation (2 agents), at each env count,
+    measured in interleaved rounds (:func:`_step_rates`)."""
     has_vmas = importlib.util.find_spec("vmas") is not None
     rows = []
     for num_envs in sizes:
         row = dict(num_envs=num_envs, agents=PatrolConfig().n_agents)
+        envs = {}
         for compile in (False, True):
             cfg, suffix = PatrolConfig(compile=compile), "_compiled" if compile else ""
-            row["patrol" + suffix] = _step_rate(
-                make_env(cfg, ShieldConfig(enabled=False), num_envs, 0), steps, repeats,
-                cfg.n_agents)
-            row["patrol_shield" + suffix] = _step_rate(
-                make_env(cfg, ShieldConfig(compile=compile), num_envs, 0), steps, repeats,
-                cfg.n_agents)
+            envs["patrol" + suffix] = make_env(cfg, ShieldConfig(enabled=False), num_envs, 0)
+            envs["patrol_shield" + suffix] = make_env(cfg, ShieldConfig(compile=compile),
+                                                      num_envs, 0)
         if has_vmas:
-            row["vmas_navigation"] = _step_rate(_vmas_env(num_envs, row["agents"]), steps,
-                                                repeats, row["agents"])
+            envs["vmas_navigation"] = _vmas_env(num_envs, row["agents"])
+        row.update(_step_rates(envs, steps, repeats, row["agents"]))
+        if has_vmas:
             row["patrol_vs_vmas"] = row["patrol_compiled"] / row["vmas_navigation"]
         # per agent-step: the shield's extra cost vs the env step it guards (both compiled)
         row["shield_cost_vs_env_step"] = row["patrol_compiled"] / row["patrol_shield_compiled"] - 1
@@ -270,10 +284,11 @@ def bench_scaling(env_agents: list[int], shield_agents: list[int], k_nearest: in
                 row["shield_us_per_agent"] = sec / (envs * n) * 1e6
             if n in env_agents:
                 cfg = PatrolConfig(n_agents=n, arena_half_size=max(1.0, 0.4 * n**0.5))
-                for shield in (False, True):
-                    env = make_env(cfg, ShieldConfig(enabled=shield, barrier=barrier), envs, 0)
-                    rate = _step_rate(env, steps, repeats, n)
-                    row["env_shield_us_per_agent" if shield else "env_us_per_agent"] = 1e6 / rate
+                rates = _step_rates(
+                    {key: make_env(cfg, ShieldConfig(enabled=shield, barrier=barrier), envs, 0)
+                     for key, shield in (("env_us_per_agent", False),
+                                         ("env_shield_us_per_agent", True))}, steps, repeats, n)
+                row.update({key: 1e6 / rate for key, rate in rates.items()})
             out.append(row)
     return out
 

@@ -8,7 +8,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from safe_marl.compiling import compiled
-from safe_marl.components import component_first, from_components
+from safe_marl.components import component_first, from_components, norm, to_components
 from safe_marl.envs import patrol_task, physics
 from safe_marl.envs.config import PatrolConfig
 
@@ -310,18 +310,17 @@ def transition(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor
     acceleration = physics.clip_to_norm(action, cfg.a_max)
     if scripted is not None:
         acceleration = torch.where(is_noncooperative.unsqueeze(-1), scripted, acceleration)
-    distance_before = (position - target).norm(dim=-1)
+    distance_before = _distances(position, target)
     p, v = physics.double_integrator_step(position, velocity, acceleration, cfg.dt)
     p, v = physics.wall_contact(p, v, cfg.arena_half_size, cfg.agent_radius)
     if cfg.v_max is not None:
         v = physics.clip_to_norm(v, cfg.v_max)
-    # the state and gaps leave batch-innermost, as the env keeps them (see PatrolEnv)
+    # the state leaves batch-innermost, as the env keeps it (see PatrolEnv)
     p, v = component_first(p, 2), component_first(v, 2)
-    gaps = tuple(component_first(g, 2) for g in arena_gaps(cfg, p, obstacle_position,
-                                                            obstacle_radius))
-    distance = (p - target).norm(dim=-1)
+    gaps = arena_gaps(cfg, p, obstacle_position, obstacle_radius)
+    distance = _distances(p, target)
     checked_in = is_checkin_agent & (distance <= cfg.d_c)
-    entity_gaps = torch.cat(gaps[:2], -1)
+    entity_gaps = from_components(torch.cat([to_components(g, 2) for g in gaps[:2]]), 2)
     task_reward = patrol_task.patrol_reward(
         entity_gaps, entity_gaps <= cfg.sensing_radius, checked_in, cfg.d_s,
         cfg.reward_collision, cfg.reward_safe, cfg.reward_checkin,
@@ -329,6 +328,11 @@ def transition(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor
     reward = task_reward + patrol_task.progress_reward(distance_before, distance,
                                                        cfg.reward_progress)
     return p, v, acceleration, gaps, distance, checked_in, task_reward, reward
+
+
+def _distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``||x_i - y_i||`` ``[*B, n]`` of ``[*B, n, d]`` points, component-first."""
+    return from_components(norm(to_components(x - y, 2)), 1)
 
 
 def sense(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor,

@@ -1,7 +1,9 @@
 """Batched point-mass physics of the patrol arena (paper, Section IV, eqs. 12-13).
 
 Pure tensor functions, no TensorDict and no config: every shape is ``[*B, n, d]`` for agents,
-``[*B, m, d]`` for obstacles. A "gap" is the surface-to-surface distance.
+``[*B, m, d]`` for obstacles. A "gap" is the surface-to-surface distance. Distances, gaps and
+violations are computed component-first and returned batch-innermost in memory (views, see
+:mod:`safe_marl.components`).
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from safe_marl.components import from_components
+from safe_marl.components import from_components, norm, to_components
 
 
 def clip_to_norm(action: Tensor, a_max: float) -> Tensor:
@@ -60,9 +62,10 @@ def off_diagonal(x: Tensor, features: int = 0) -> Tensor:
 
 def agent_agent_gaps(position: Tensor, radius: float) -> Tensor:
     """Surface gaps between all agent pairs, ``[*B, n, n]``, with ``+inf`` on the diagonal."""
-    gaps = centre_distances(position, position) - 2 * radius
-    eye = torch.eye(position.shape[-2], dtype=torch.bool, device=position.device)
-    return gaps.masked_fill(eye, float("inf"))
+    gaps = to_components(centre_distances(position, position) - 2 * radius, 2)  # [n, n, *B]
+    n, batch = position.shape[-2], position.dim() - 2
+    eye = torch.eye(n, dtype=torch.bool, device=position.device).view(n, n, *[1] * batch)
+    return from_components(gaps.masked_fill(eye, float("inf")), 2)
 
 
 def agent_obstacle_gaps(
@@ -76,12 +79,14 @@ def agent_obstacle_gaps(
 def centre_distances(x: Tensor, y: Tensor) -> Tensor:
     """``||x_i - y_j||`` ``[*B, n, m]`` of ``x`` ``[*B, n, d]``, ``y`` ``[*B, m, d]``: elementwise,
     unlike ``torch.cdist``, so it fuses under ``torch.compile``, and exactly symmetric."""
-    return (x.unsqueeze(-2) - y.unsqueeze(-3)).norm(dim=-1)
+    difference = to_components(x, 2).unsqueeze(1) - to_components(y, 2).unsqueeze(2)
+    return from_components(norm(difference), 2)  # [d, m, n, *B] -> [m, n, *B] -> [*B, n, m]
 
 
 def wall_gaps(position: Tensor, radius: float, half_size: float) -> Tensor:
     """Surface gaps to the ``2 d`` walls, ``[*B, n, 2d]``: the ``+x_i`` walls, then ``-x_i``."""
-    return torch.cat([half_size - position - radius, half_size + position - radius], dim=-1)
+    p = to_components(position, 2)
+    return from_components(torch.cat([half_size - p - radius, half_size + p - radius]), 2)
 
 
 def violations(
