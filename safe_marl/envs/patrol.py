@@ -8,7 +8,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from safe_marl.compiling import compiled
-from safe_marl.components import component_first, from_components, norm, to_components
+from safe_marl.components import component_first, from_components, to_components
 from safe_marl.envs import patrol_task, physics
 from safe_marl.envs.config import PatrolConfig
 
@@ -272,10 +272,11 @@ class PatrolEnv(EnvBase):
             task_reward=(task_reward.unsqueeze(-1) if task_reward is not None
                          else self.position.new_zeros(*B, n, 1)),
             noncooperative=self.is_noncooperative.view(1, n, 1).expand(*B, n, 1).clone(),
-            batch_size=(*B, n),
+            batch_size=(*B, n), device=self.device,
         )
         obstacles = TensorDict(position=self.obstacle_position.clone(),
-                               radius=self.obstacle_radius.clone(), batch_size=(*B, m))
+                               radius=self.obstacle_radius.clone(), batch_size=(*B, m),
+                               device=self.device)
         return TensorDict(
             {GROUP: agents, "obstacles": obstacles,
              "collision": (hit_agent | hit_obstacle | hit_wall).any(-1, keepdim=True),
@@ -332,7 +333,7 @@ def transition(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor
 
 def _distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """``||x_i - y_i||`` ``[*B, n]`` of ``[*B, n, d]`` points, component-first."""
-    return from_components(norm(to_components(x - y, 2)), 1)
+    return from_components(torch.linalg.vector_norm(to_components(x - y, 2), dim=0), 1)
 
 
 def sense(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor,

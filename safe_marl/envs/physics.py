@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from safe_marl.components import from_components, norm, to_components
+from safe_marl.components import from_components, to_components
 
 
 def clip_to_norm(action: Tensor, a_max: float) -> Tensor:
@@ -80,7 +80,8 @@ def centre_distances(x: Tensor, y: Tensor) -> Tensor:
     """``||x_i - y_j||`` ``[*B, n, m]`` of ``x`` ``[*B, n, d]``, ``y`` ``[*B, m, d]``: elementwise,
     unlike ``torch.cdist``, so it fuses under ``torch.compile``, and exactly symmetric."""
     difference = to_components(x, 2).unsqueeze(1) - to_components(y, 2).unsqueeze(2)
-    return from_components(norm(difference), 2)  # [d, m, n, *B] -> [m, n, *B] -> [*B, n, m]
+    # [d, m, n, *B] -> [m, n, *B] -> [*B, n, m]
+    return from_components(torch.linalg.vector_norm(difference, dim=0), 2)
 
 
 def wall_gaps(position: Tensor, radius: float, half_size: float) -> Tensor:
@@ -99,11 +100,11 @@ def violations(
     each agent-obstacle and agent-wall pair once. Reduced pairs-first (``[n, k, *B]``, outputs
     batch-innermost, see :mod:`safe_marl.components`).
     """
-    pairs_first = [g.movedim((-2, -1), (0, 1)) for g in (gap_agents, gap_obstacles, gap_walls)]
-    # 0/1 as integers: inductor reduces bool tensors element by element
-    close = [torch.where(g <= d_s, 1, 0) for g in pairs_first]
+    # pairs-first 0/1 integers [n, k, *B]: inductor reduces bool tensors element by element
+    close = [(g <= d_s).int().movedim((-2, -1), (0, 1))
+             for g in (gap_agents, gap_obstacles, gap_walls)]
     n = gap_agents.shape[-1]
-    above_diagonal = torch.ones(n, n, dtype=torch.bool, device=gap_agents.device).triu(1)
-    unordered = torch.where(above_diagonal.view(n, n, *[1] * (gap_agents.dim() - 2)), close[0], 0)
-    pairs = unordered.sum((0, 1)) + close[1].sum((0, 1)) + close[2].sum((0, 1))
+    above_diagonal = torch.ones(n, n, dtype=torch.int, device=gap_agents.device).triu(1)
+    unordered = close[0] * above_diagonal.view(n, n, *[1] * (gap_agents.dim() - 2))
+    pairs = unordered.sum((0, 1)) + close[1].sum((0, 1)) + close[2].sum((0, 1))  # int64
     return *(from_components(c.sum(1) > 0, 1) for c in close), pairs
