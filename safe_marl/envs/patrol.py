@@ -8,7 +8,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from safe_marl.compiling import compiled
-from safe_marl.components import component_first, from_components, to_components
+from safe_marl.components import component_first, from_components, norm, to_components
 from safe_marl.envs import patrol_task, physics
 from safe_marl.envs.config import PatrolConfig
 
@@ -333,7 +333,7 @@ def transition(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor
 
 def _distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """``||x_i - y_i||`` ``[*B, n]`` of ``[*B, n, d]`` points, component-first."""
-    return from_components(torch.linalg.vector_norm(to_components(x - y, 2), dim=0), 1)
+    return from_components(norm(to_components(x - y, 2)), 1)
 
 
 def sense(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor,

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from safe_marl.components import from_components, to_components
+from safe_marl.components import from_components, norm, to_components
 
 
 def clip_to_norm(action: Tensor, a_max: float) -> Tensor:
@@ -80,8 +80,7 @@ def centre_distances(x: Tensor, y: Tensor) -> Tensor:
     """``||x_i - y_j||`` ``[*B, n, m]`` of ``x`` ``[*B, n, d]``, ``y`` ``[*B, m, d]``: elementwise,
     unlike ``torch.cdist``, so it fuses under ``torch.compile``, and exactly symmetric."""
     difference = to_components(x, 2).unsqueeze(1) - to_components(y, 2).unsqueeze(2)
-    # [d, m, n, *B] -> [m, n, *B] -> [*B, n, m]
-    return from_components(torch.linalg.vector_norm(difference, dim=0), 2)
+    return from_components(norm(difference), 2)  # [d, m, n, *B] -> [m, n, *B] -> [*B, n, m]
 
 
 def wall_gaps(position: Tensor, radius: float, half_size: float) -> Tensor:
