@@ -190,35 +190,31 @@ def _place_discs(
     """One sequential placement attempt; returns the discs and which batch elements succeeded.
 
     Each disc takes the first clear one of up to ``tries`` uniform draws, drawn
-    :data:`_DRAWS_AT_ONCE` at a time (still uniform on the clear region). The gaps are computed
-    per placed disc and component on ``[batch, draws]`` blocks: as ``[batch, draws, k, d]``
-    broadcasts these small eager operations ran over 2 to 5 trailing elements at a time, ~1.2 ms
-    for 400 envs' new waypoints."""
-    batch, _, d = placed_p.shape
-    first = placed_p.shape[-2]
-    # [k, d] lists of [batch, 1] columns and [k] radii, to broadcast against [batch, draws]
-    placed = [list(p.unsqueeze(-1).unbind(-2)) for p in placed_p.unbind(-2)]
-    radii = list(placed_r.unsqueeze(-1).unbind(-2))
+    :data:`_DRAWS_AT_ONCE` at a time (still uniform on the clear region). The gaps
+    ``[batch, draws, k]`` are summed component by component: as ``[batch, draws, k, d]``
+    broadcasts these small eager operations ran over 2 or 3 trailing elements at a time, and one
+    draw per round cost a host sync per round (~1.2 ms for 400 envs' new waypoints)."""
+    batch, first, d = placed_p.shape
+    placed = list(placed_p.movedim(-1, 0))  # components, each [batch, k]
     ok = torch.ones(batch, dtype=torch.bool, device=placed_p.device)
     for _ in range(count):
-        point = placed_p.new_zeros(d, batch, 1)
+        point = [placed_p.new_zeros(batch) for _ in range(d)]
         todo = torch.ones_like(ok)
         for _ in range(math.ceil(tries / _DRAWS_AT_ONCE)):
             draw = torch.rand(d, batch, _DRAWS_AT_ONCE, generator=generator,
                               device=placed_p.device, dtype=placed_p.dtype)
             candidates = (draw * 2 - 1) * limit
-            clear = torch.ones_like(draw[0], dtype=torch.bool)
-            for p, r in zip(placed, radii, strict=True):
-                centre = sum((c - x) ** 2 for c, x in zip(candidates, p, strict=True)).sqrt()
-                clear &= centre - r - radius > clearance
-            first_clear = clear.int().argmax(-1, keepdim=True)
+            centre = sum((c.unsqueeze(-1) - p.unsqueeze(-2)) ** 2
+                         for c, p in zip(candidates, placed, strict=True)).sqrt()
+            clear = (centre - placed_r.unsqueeze(-2) - radius > clearance).all(-1)
+            first_clear = clear.int().argmax(-1, keepdim=True)  # the first clear draw
             found = todo & clear.any(-1)
-            pick = candidates.gather(2, first_clear.expand(d, batch, 1))
-            point = torch.where(found.unsqueeze(-1), pick, point)
+            point = [torch.where(found, c.gather(1, first_clear).squeeze(1), x)
+                     for c, x in zip(candidates, point, strict=True)]
             todo = todo & ~found
             if not todo.any():
                 break
         ok &= ~todo
-        placed.append(list(point))
-        radii.append(placed_r.new_full((batch, 1), radius))
-    return torch.stack([torch.cat(p, -1) for p in placed[first:]], -2), ok
+        placed = [torch.cat([p, x.unsqueeze(-1)], -1) for p, x in zip(placed, point, strict=True)]
+        placed_r = torch.cat([placed_r, placed_r.new_full((batch, 1), radius)], -1)
+    return torch.stack(placed, -1)[:, first:], ok
