@@ -46,3 +46,8 @@ def component_first(x: Tensor, trailing: int) -> Tensor:
     of a contiguous :func:`to_components` copy. The env keeps its state this way, so that
     compiled code reading it through :func:`to_components` loads contiguous blocks."""
     return from_components(to_components(x, trailing).contiguous(), trailing)
+
+
+def pairs_first(x: Tensor) -> Tensor:
+    """Pairwise ``x`` ``[*B, n, k]`` (agent ``i``, entity ``j``) as ``[n, k, *B]`` (a view)."""
+    return x.movedim((-2, -1), (0, 1))

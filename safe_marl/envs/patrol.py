@@ -8,7 +8,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from safe_marl.compiling import compiled
-from safe_marl.components import component_first, from_components, norm, to_components
+from safe_marl.components import component_first, from_components, norm, pairs_first, to_components
 from safe_marl.envs import patrol_task, physics
 from safe_marl.envs.config import PatrolConfig
 
@@ -350,6 +350,6 @@ def sense(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor,
         position, velocity, target, is_checkin_agent, obstacle_position, obstacle_radius,
         gap_agents, gap_obstacles, cfg.sensing_radius,
     )
-    min_gap = torch.cat([g.movedim((-2, -1), (0, 1)) for g in gaps], 1).amin(1)  # [n, *B]
+    min_gap = torch.cat([pairs_first(g) for g in gaps], 1).amin(1)  # [n, *B]
     return (observation, from_components(min_gap, 1).unsqueeze(-1), hit_agent, hit_obstacle,
             hit_wall, pairs)

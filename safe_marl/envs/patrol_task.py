@@ -11,7 +11,7 @@ import math
 import torch
 from torch import Tensor
 
-from safe_marl.components import from_components, to_components
+from safe_marl.components import from_components, pairs_first, to_components
 from safe_marl.envs.physics import off_diagonal
 
 #: candidate points drawn per round of :func:`_place_discs`
@@ -122,11 +122,11 @@ def local_observation(
     # [2d, n, n - 1, *B]: relative position and velocity of every other agent
     state = torch.cat([p, v])
     rel = off_diagonal(state.unsqueeze(1) - state.unsqueeze(2), features=trailing)
-    seen_agents = off_diagonal(gap_agents.movedim((-2, -1), (0, 1)) <= sensing_radius,
+    seen_agents = off_diagonal(pairs_first(gap_agents) <= sensing_radius,
                                features=trailing).to(p.dtype).unsqueeze(0)  # [1, n, n - 1, *B]
     agent_part = torch.cat([rel * seen_agents, seen_agents])
     obstacle_rel = obstacles.unsqueeze(1) - p.unsqueeze(2)  # [d, n, m, *B]
-    seen_obstacles = (gap_obstacles.movedim((-2, -1), (0, 1)) <= sensing_radius).to(p.dtype)
+    seen_obstacles = (pairs_first(gap_obstacles) <= sensing_radius).to(p.dtype)
     seen_obstacles = seen_obstacles.unsqueeze(0)  # [1, n, m, *B]
     obstacle_part = torch.cat([obstacle_rel, radius.expand_as(seen_obstacles)])
     obstacle_part = torch.cat([obstacle_part * seen_obstacles, seen_obstacles])

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from safe_marl.components import from_components, norm, to_components
+from safe_marl.components import from_components, norm, pairs_first, to_components
 
 
 def clip_to_norm(action: Tensor, a_max: float) -> Tensor:
@@ -100,7 +100,7 @@ def violations(
     batch-innermost, see :mod:`safe_marl.components`).
     """
     # pairs-first 0/1 integers [n, k, *B]: inductor reduces bool tensors element by element
-    close = [(g <= d_s).int().movedim((-2, -1), (0, 1))
+    close = [pairs_first((g <= d_s).int())
              for g in (gap_agents, gap_obstacles, gap_walls)]
     n = gap_agents.shape[-1]
     above_diagonal = torch.ones(n, n, dtype=torch.int, device=gap_agents.device).triu(1)
