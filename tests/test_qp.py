@@ -644,6 +644,30 @@ def test_compiled_solver_matches_eager(rows: int) -> None:
         torch.testing.assert_close(g_compiled, g_eager, rtol=0, atol=1e-5)
 
 
+def test_compiled_repair_matches_eager() -> None:
+    """Compiled, the infeasible instances are repaired in padded buckets of 16 (three here, the
+    last half padding): the same relaxations and flags as eager, and the same gradients. A
+    padded duplicate that passed its gradient on would double its instance's."""
+    inst = [torch.as_tensor(x, dtype=F32) for x in make_instances("infeasible", "norm", 2, 40,
+                                                                  seed=3)]
+    solutions, grads = [], []
+    for compile in (False, True):
+        u, A, b = (x.clone().requires_grad_() for x in inst[:3])
+        sol = solve_safety_qp(u, A, b, a_max=inst[3], compile=compile)
+        weights = torch.linspace(-1, 1, sol.action.numel()).view_as(sol.action)
+        (sol.action * weights).sum().backward()
+        solutions.append(sol)
+        grads.append([u.grad, A.grad, b.grad])
+    eager, compiled = solutions
+    assert eager.infeasible.all()
+    for field in ("infeasible", "active_rows", "norm_active"):
+        assert torch.equal(getattr(eager, field), getattr(compiled, field))
+    torch.testing.assert_close(compiled.relaxation, eager.relaxation)
+    torch.testing.assert_close(compiled.action, eager.action, rtol=0, atol=1e-5)
+    for g_eager, g_compiled in zip(*grads, strict=True):  # gradients reach ~1e5 here
+        torch.testing.assert_close(g_compiled, g_eager, rtol=1e-4, atol=1e-3)
+
+
 @pytest.mark.parametrize("case", ["many", "near_parallel", "infeasible"])
 @pytest.mark.parametrize("dtype", [F64, F32])
 def test_unrolled_plane_search_finds_the_same_active_sets(case: str, dtype: torch.dtype) -> None:

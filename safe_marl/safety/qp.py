@@ -86,8 +86,10 @@ def _gram(A_S: Sequence[Sequence[Tensor]], pad: Sequence[Tensor]) -> list[list[T
 
 
 def _gram_adjugate(g: Sequence[Sequence[Tensor]]) -> tuple[list[list[Tensor]], Tensor]:
-    """Adjugate and determinant of a symmetric ``d x d`` matrix of ``[N]`` entries, d = 2, 3."""
+    """Adjugate and determinant of a symmetric ``d x d`` matrix of ``[N]`` entries, d = 1-3."""
     d = len(g)
+    if d == 1:
+        return [[torch.ones_like(g[0][0])]], g[0][0]
     if d == 2:
         return [[g[1][1], -g[0][1]], [-g[1][0], g[0][0]]], g[0][0] * g[1][1] - g[0][1] * g[1][0]
     if d == 3:
@@ -137,7 +139,8 @@ def _active_set_solution(
 
 def _tolerance(u_hat: Tensor, radius: Tensor, unit: float) -> Tensor:
     """Feasibility tolerance ``[N]`` of instances ``u_hat`` ``[d, N]``, scaled like them."""
-    finite_r = torch.where(torch.isinf(radius), 0, radius)
+    # a comparison, not isinf: inductor compiles isinf to a scalar loop (radius >= 0)
+    finite_r = torch.where(radius < math.inf, radius, 0)
     return unit * (1 + dot(u_hat, u_hat).sqrt() + finite_r)
 
 
@@ -379,6 +382,36 @@ def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, s
     return ok
 
 
+# The least-violation candidates solve tiny linear systems, ``d`` = 2, 3 unknowns, spelled out
+# elementwise: compiled, they fuse into the repair's loops, where batched LAPACK calls looped over
+# the matrices one by one (~0.3 ms a repair call of 16 instances).
+
+
+def _solve_square(E: Tensor, e: Tensor) -> Tensor:
+    """``u`` with ``E u = e`` for ``E`` ``[..., d, d]`` (rows), ``e`` ``[..., d]``, ``d`` = 2, 3,
+    by Cramer's rule: column ``i`` of the adjugate is the cross product of the other rows
+    (in 2-D, the perpendicular of the other row). Non-finite where ``E`` is singular."""
+    rows = E.unbind(-2)
+    if len(rows) == 2:
+        cols = [torch.stack([rows[1][..., 1], -rows[1][..., 0]], -1),
+                torch.stack([-rows[0][..., 1], rows[0][..., 0]], -1)]
+    else:
+        cols = [torch.linalg.cross(rows[(i + 1) % 3], rows[(i + 2) % 3], dim=-1)
+                for i in range(3)]
+    det = (rows[0] * cols[0]).sum(-1, keepdim=True)
+    return sum(e[..., i, None] * col for i, col in enumerate(cols)) / det
+
+
+def _row_space_solve(E: Tensor, r: Tensor) -> Tensor:
+    """``E^T (E E^T)^{-1} r`` for ``E`` ``[..., m, d]`` of ``m`` = 1, 2 rows, ``r`` ``[..., m]``:
+    the minimal-norm ``u`` with ``E u = r``. Non-finite where the rows are dependent."""
+    rows = E.unbind(-2)
+    gram = [[(x * y).sum(-1) for y in rows] for x in rows]
+    adj, det = _gram_adjugate(gram)
+    weights = [sum(a * r[..., t] for t, a in enumerate(adj_s)) / det for adj_s in adj]
+    return sum(w.unsqueeze(-1) * row for w, row in zip(weights, rows, strict=True))
+
+
 def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor, ball: bool) -> Tensor:
     """Candidate points ``[M, C, d]`` for the least-violation problem ``min t`` s.t.
     ``A u <= b + t lin, ||u|| <= radius`` (:func:`_least_violation`; natural layout: ``A``
@@ -409,16 +442,13 @@ def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor, ball: b
         e = w0.unsqueeze(-1) * b_j - w_j * b0.unsqueeze(-1)  # [M, C, m-1]
         ok = w0 > 0
         if m == d + 1:  # a vertex
-            u, info = torch.linalg.solve_ex(E, e)
-            ok = ok & (info == 0) & torch.isfinite(u).all(-1)
-            points.append(torch.where(ok.unsqueeze(-1), u, 0))
+            u = _solve_square(E, e)
+            points.append(torch.where((ok & torch.isfinite(u).all(-1)).unsqueeze(-1), u, 0))
             continue
         # on the sphere: c the tie set's minimal-norm point, rho the radius of its slice
         if m > 1:
-            gram_inv, info = torch.linalg.inv_ex(E @ E.mT)
-            pseudo = E.mT @ gram_inv  # [M, C, d, m-1]: c = pseudo e
-            c = (pseudo @ e.unsqueeze(-1)).squeeze(-1)
-            ok = ok & (info == 0) & torch.isfinite(c).all(-1)
+            c = _row_space_solve(E, e)
+            ok = ok & torch.isfinite(c).all(-1)
         else:
             c = torch.zeros_like(a0)
         rho = (radius[:, None] ** 2 - (c * c).sum(-1)).clamp_min(0).sqrt().unsqueeze(-1)
@@ -427,7 +457,8 @@ def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor, ball: b
                  else torch.linalg.cross(E[..., 0, :], E[..., 1, :]))
             steps = [v, -v]
         else:  # least common value: along minus the first row's normal, within the tie set
-            steps = [-(a0 - (pseudo @ (E @ a0.unsqueeze(-1))).squeeze(-1)) if m > 1 else -a0]
+            steps = [-(a0 - _row_space_solve(E, (E * a0.unsqueeze(2)).sum(-1))) if m > 1
+                     else -a0]
         for step in steps:
             length = step.norm(dim=-1, keepdim=True)
             use = (ok & (length.squeeze(-1) > _MIN_DET[A.dtype])).unsqueeze(-1)
@@ -454,7 +485,8 @@ def _violation_bound(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Ten
         part = slice(i, i + step)
         u = _violation_points(A_n[part], b_n[part], lin_n[part], radius[part], ball)
         u = u * (radius[part, None, None] / u.norm(dim=-1, keepdim=True)).clamp(max=1)
-        excess = u @ A_n[part].mT - b_n[part].unsqueeze(1)  # [M, C, k]
+        # [M, C, k], elementwise (a bmm would be an extern call under compile)
+        excess = (u.unsqueeze(2) * A_n[part].unsqueeze(1)).sum(-1) - b_n[part].unsqueeze(1)
         t = torch.where(relaxed[part, None], excess / scale[part, None], -math.inf).amax(-1)
         hard = torch.where(relaxed[part, None], -math.inf, excess).amax(-1)
         bounds.append(torch.where(hard <= tol[part, None], t, math.inf).amin(-1))
@@ -555,14 +587,67 @@ _REPAIR_BUCKET = 16
 def _repair(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, chunk_size: int,
             ball: bool) -> tuple[Tensor, ...]:
     """Prepared float64 instances solved again: :func:`_least_violation`, then the closed form
-    of the (relaxed) projection (differentiable). One graph under ``compile``. Returns the
-    solution ``[d, M]``, whether the set was empty, the active rows, the sphere flags, ``t``,
-    and (for :func:`_bisected`) which ``t`` the certificate rejected and the fine tolerance."""
+    of the (relaxed) projection (differentiable). Returns the solution ``[d, M]``, whether the
+    set was empty, the active rows, the sphere flags, ``t``, and (for :func:`_bisected`) which
+    ``t`` the certificate rejected and the fine tolerance."""
     with torch.no_grad():
         sets, sphere, empty, t, missed, fine = _least_violation(
             *(x.detach() for x in (u_hat, A, b, radius)), lin, chunk_size, ball)
     u = _closed_form(u_hat, A, b + t * lin, radius, sets, sphere)
     return u, empty, sets, sphere, t, missed, fine
+
+
+def _relaxation_weights(relax_weight: Tensor | None, ids: Tensor, k_lin: int, k: int,
+                        like: Tensor) -> Tensor:
+    """Each row's relaxation weight ``[k, M]`` for the instances ``ids`` ``[M]``:
+    ``relax_weight``'s ``[k_lin, N]`` (default 1) on the linear rows, 0 on the box's."""
+    weight = (like.new_ones(k_lin, len(ids)) if relax_weight is None
+              else relax_weight.detach().to(like.dtype)[:, ids])
+    return torch.cat([weight, weight.new_zeros(k - k_lin, len(ids))])
+
+
+def _written(solution: Sequence[Tensor], ids: Tensor, u: Tensor, empty: Tensor, sets: Tensor,
+             sphere: Tensor, relax: Tensor, k: int) -> list[Tensor]:
+    """A pass's ``solution`` fields (:class:`QPSolution`'s, flags as int32) with the instances
+    ``ids`` ``[M]`` replaced: solution ``u`` ``[d, M]``, ``empty``, active ``sets`` ``[d, M]``
+    (``k`` = empty slot), sphere flags and relaxation ``[M]``."""
+    action, infeasible, active_rows, norm_active, relaxation = solution
+    return [action.index_copy(0, ids, u.T.to(action.dtype)),
+            infeasible.index_copy(0, ids, empty.to(infeasible.dtype)),
+            active_rows.index_copy(0, ids, (sets < k).sum(0)),
+            norm_active.index_copy(0, ids, sphere.to(norm_active.dtype)),
+            relaxation.index_copy(0, ids, relax.to(relaxation.dtype))]
+
+
+def _repaired(solution: Sequence[Tensor], prepared: Sequence[Tensor], relax_weight: Tensor | None,
+              ids: Tensor, real: Tensor, k_lin: int, chunk_size: int
+              ) -> tuple[list[Tensor], Tensor, Tensor, Tensor]:
+    """:func:`_repair` of the instances ``ids`` ``[M]`` of a pass over ``prepared``, written
+    into its ``solution`` (:func:`_written`): one graph under ``compile``, gathers and writes
+    included (eager, they were ~40 small operations, ~0.4 ms a call). ``real`` ``[M]`` marks
+    the ids that are not padding: a padded duplicate gets no gradient. Also returns, per id,
+    which ``t`` the certificate rejected, ``t`` and the fine tolerance (for
+    :func:`_bisected`)."""
+    x = [p[..., ids] for p in prepared]
+    k = x[1].shape[1]
+    lin = _relaxation_weights(relax_weight, ids, k_lin, k, x[2])
+    u, empty, sets, sphere, t, missed, fine = _repair(*x, lin, chunk_size, k == k_lin)
+    u = torch.where(real, u, u.detach())
+    return _written(solution, ids, u, empty, sets, sphere, t, k), missed, t, fine
+
+
+def _bisected_into(solution: Sequence[Tensor], prepared: Sequence[Tensor],
+                   relax_weight: Tensor | None, ids: Tensor, hi: Tensor, fine: Tensor, k_lin: int,
+                   chunk_size: int) -> list[Tensor]:
+    """The instances ``ids`` whose least violation :func:`_repaired` missed (degenerate optima,
+    rare), by :func:`_bisected` from its bound ``hi``, written into ``solution``."""
+    x = [p[..., ids] for p in prepared]
+    k = x[1].shape[1]
+    lin = _relaxation_weights(relax_weight, ids, k_lin, k, x[2])
+    with torch.no_grad():
+        t, sets, sphere = _bisected(*(p.detach() for p in x), lin, hi, fine, chunk_size)
+    u = _closed_form(x[0], x[1], x[2] + t * lin, x[3], sets, sphere)
+    return _written(solution, ids, u, torch.ones_like(sphere), sets, sphere, t, k)
 
 
 def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None,
@@ -575,14 +660,16 @@ def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | No
     # the closed forms are evaluated in float64: two near-parallel rows divide by det ~ angle^2
     # and cancel catastrophically in float32 (1e-2 errors at angle 1e-2)
     u_c, A_c, b_c, r_c = (x.to(torch.float64) for x in (u_hat, A, b, radius))
-    # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1
-    square = dot(A_c, A_c)
+    # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1. A row and
+    # its right side are scaled alike, so the scale needs only the input's precision: float64
+    # square roots and divisions took ~40% of this graph at 8 float32 rows
+    square = dot(A, A)
     keep = square > 0 if row_mask is None else row_mask & (square > 0)
-    norm = torch.where(keep, square, 1).sqrt()  # zero rows: a zero gradient, not NaN
+    scale = torch.where(keep, square, 1).rsqrt().to(torch.float64)  # zero rows: no NaN gradient
     # per component, so that every use of ``keep`` has its [k, N] shape: compiled, one loop, and
     # the flag never goes through memory as a bool (see batch_pass)
-    A_c = torch.stack([torch.where(keep, a / norm, 0) for a in A_c])
-    b_c = torch.where(keep, b_c / norm, 1)
+    A_c = torch.stack([torch.where(keep, a * scale, 0) for a in A_c])
+    b_c = torch.where(keep, b_c * scale, 1)
     if bound == "box":  # the box is 2 d more rows, the sphere is off
         d, N = u_c.shape
         eye = torch.eye(d, dtype=A_c.dtype, device=A_c.device).unsqueeze(-1).expand(d, d, N)
@@ -736,38 +823,23 @@ def finish(
 ) -> QPSolution:
     """The :class:`QPSolution` of a pass (:func:`batch_pass`'s ``fields``) over ``prepared``
     instances (:func:`prepare_instances`) of ``k_lin`` linear rows (the box's follow), with the
-    instances it flagged solved again (``relax_weight`` as in :func:`solve_components`): a few,
-    a count new at every call, so eager, or ``compile``d for buckets of
-    :data:`_REPAIR_BUCKET` (padded; eager, these ~300 small operations took ~2.9 ms for one
+    instances it flagged solved again (``relax_weight`` as in :func:`solve_components`,
+    :func:`_repaired`): a few, a count new at every call, so eager, or ``compile``d for buckets
+    of :data:`_REPAIR_BUCKET` (padded; eager, these ~300 small operations took ~2.9 ms for one
     instance)."""
-    action, infeasible, active_rows, norm_active, relaxation, repair = fields
-    infeasible, norm_active = infeasible.bool(), norm_active.bool()
+    *solution, repair = fields
     fix = repair.nonzero().squeeze(-1)
-    if not len(fix):
-        return QPSolution(action, infeasible, active_rows, norm_active, relaxation)
-    bucket = _REPAIR_BUCKET if compile else len(fix)
-    rows = torch.cat([fix, fix[-1:].expand(-len(fix) % bucket)])  # whole buckets
-    k = prepared[1].shape[1]
-    weight = (prepared[2].new_ones(k_lin, len(rows)) if relax_weight is None
-              else relax_weight.detach().to(prepared[2].dtype)[:, rows])
-    lin = torch.cat([weight, weight.new_zeros(k - k_lin, len(rows))])  # 0 on the box rows
-    run = compiled(_repair) if compile else _repair
-    parts = [run(*(x[..., part] for x in prepared), lin[:, i:i + bucket], chunk_size, k == k_lin)
-             for i, part in zip(range(0, len(rows), bucket), rows.split(bucket), strict=True)]
-    u, empty, sets, on_sphere, relax, missed, fine = (
-        torch.cat(field, -1)[..., :len(fix)] for field in zip(*parts, strict=True))
-    lin = lin[:, :len(fix)]
-    redo = missed.nonzero().squeeze(-1)
-    if len(redo):  # degenerate optima: bisected (rare)
-        x = [p[..., fix[redo]] for p in prepared]
-        with torch.no_grad():
-            relax[redo], sets[:, redo], on_sphere[redo] = _bisected(
-                *(t.detach() for t in x), lin[:, redo], relax[redo], fine[redo], chunk_size)
-        u = u.index_copy(1, redo, _closed_form(x[0], x[1], x[2] + relax[redo] * lin[:, redo],
-                                               x[3], sets[:, redo], on_sphere[redo]))
-    action = action.index_copy(0, fix, u.T.to(action.dtype))
-    infeasible = infeasible.index_copy(0, fix, empty)
-    active_rows = active_rows.index_copy(0, fix, (sets < k).sum(0))
-    norm_active = norm_active.index_copy(0, fix, on_sphere)
-    relaxation = relaxation.index_copy(0, fix, relax.to(relaxation.dtype))
-    return QPSolution(action, infeasible, active_rows, norm_active, relaxation)
+    if len(fix):
+        bucket = _REPAIR_BUCKET if compile else len(fix)
+        pad = -len(fix) % bucket
+        ids = torch.cat([fix, fix[-1:].expand(pad)])  # whole buckets
+        real = torch.arange(len(ids), device=ids.device) < len(fix)
+        run = compiled(_repaired) if compile else _repaired
+        for part, part_real in zip(ids.split(bucket), real.split(bucket), strict=True):
+            solution, missed, t, fine = run(solution, prepared, relax_weight, part, part_real,
+                                            k_lin, chunk_size)
+            if missed.any():
+                solution = _bisected_into(solution, prepared, relax_weight, part[missed],
+                                          t[missed], fine[missed], k_lin, chunk_size)
+    action, infeasible, active_rows, norm_active, relaxation = solution
+    return QPSolution(action, infeasible.bool(), active_rows, norm_active.bool(), relaxation)

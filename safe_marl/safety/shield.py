@@ -110,24 +110,37 @@ class CBFSafetyFilter(nn.Module):
                           neighbour_acceleration, noncooperative, neighbour_position,
                           neighbour_velocity)]
         flat[7:] = [None if x is None else (x[..., 0, :] if x.dim() > 3 else x) for x in flat[7:]]
-        instances, solve = ((compiled(_prepared_instances), compiled(batch_pass)) if self.compile
-                            else (_prepared_instances, batch_pass))
+        instances, solve, outputs = ((compiled(_prepared_instances), compiled(batch_pass),
+                                      compiled(_agent_outputs)) if self.compile
+                                     else (_prepared_instances, batch_pass, _agent_outputs))
         prepared, weight, out_of_domain = instances(*flat, self, dtype)
         unroll = self.compile and unrolls(weight.shape[0], d, self.bound)
         fields = solve(*prepared, dtype, unroll)
         # repairs what the pass flagged
         sol = finish(fields, prepared, len(weight), weight, compile=self.compile)
-        nominal = prepared[0]  # the bounded nominal actions, [d, N]
-        # component-first norms: over a trailing dimension of 2 one takes ~0.2 ms at 8,192
-        correction = norm(sol.action.T - nominal)
-        intervened = correction > 1e-6 * (1 + norm(nominal))
+        return outputs(sol.action, prepared[0], sol.infeasible, sol.active_rows, out_of_domain,
+                       tuple(batch), action.dtype)
 
-        def per_agent(x: Tensor) -> Tensor:  # [n * envs, ...] agent-major -> [*B, n, ...]
-            return x.view(n, envs, *x.shape[1:]).transpose(0, 1).reshape(*batch, n, -1)
 
-        return (per_agent(sol.action).to(action.dtype), per_agent(intervened),
-                per_agent(correction.detach().float()), per_agent(sol.infeasible),
-                per_agent(sol.active_rows), per_agent(out_of_domain.flatten()))
+def _agent_outputs(
+    action: Tensor, nominal: Tensor, infeasible: Tensor, active_rows: Tensor,
+    out_of_domain: Tensor, batch: tuple[int, ...], dtype: torch.dtype,
+) -> tuple[Tensor, ...]:
+    """:meth:`CBFSafetyFilter.forward`'s outputs, each ``[*B, n, ...]``, from the solution's
+    agent-major fields (instance ``i * envs + e``: ``action`` ``[N, d]``, flags ``[N]``), the
+    bounded nominal actions ``[d, N]`` and ``out_of_domain`` ``[n, envs]``: one graph under
+    ``compile`` (eager, these ~30 small operations took ~0.3 ms at 4,096 envs)."""
+    n = out_of_domain.shape[0]
+    # component-first norms: over a trailing dimension of 2 one takes ~0.2 ms at 8,192
+    correction = norm(action.T - nominal)
+    intervened = correction > 1e-6 * (1 + norm(nominal))
+
+    def per_agent(x: Tensor) -> Tensor:  # [n * envs, ...] agent-major -> [*B, n, ...]
+        return x.view(n, -1, *x.shape[1:]).transpose(0, 1).reshape(*batch, n, -1)
+
+    return (per_agent(action).to(dtype), per_agent(intervened),
+            per_agent(correction.detach().float()), per_agent(infeasible),
+            per_agent(active_rows), per_agent(out_of_domain.flatten()))
 
 
 def _prepared_instances(
