@@ -382,41 +382,42 @@ def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, s
     return ok
 
 
-# The least-violation candidates solve tiny linear systems, ``d`` = 2, 3 unknowns, spelled out
-# elementwise: compiled, they fuse into the repair's loops, where batched LAPACK calls looped over
-# the matrices one by one (~0.3 ms a repair call of 16 instances).
+# The least-violation candidates are component-first like the rest (``[d, C, M]``, instances
+# innermost: compiled, the loops vectorise over the instances; in the natural ``[M, C, d]``
+# layout they ran as scalar loops over 2 components) and their tiny linear systems, ``d`` = 2, 3
+# unknowns, are spelled out elementwise, where batched LAPACK calls looped over the matrices one
+# by one: the compiled repair of 16 instances took ~0.4 ms with them, ~0.2 ms now.
 
 
 def _solve_square(E: Tensor, e: Tensor) -> Tensor:
-    """``u`` with ``E u = e`` for ``E`` ``[..., d, d]`` (rows), ``e`` ``[..., d]``, ``d`` = 2, 3,
-    by Cramer's rule: column ``i`` of the adjugate is the cross product of the other rows
-    (in 2-D, the perpendicular of the other row). Non-finite where ``E`` is singular."""
-    rows = E.unbind(-2)
+    """``u`` ``[d, ...]`` with ``E u = e`` for rows ``E`` ``[d, ..., d (row), ...]`` (the row
+    index at dimension 2), ``e`` ``[..., d (row), ...]``, ``d`` = 2, 3, by Cramer's rule: column
+    ``i`` of the adjugate is the cross product of the other rows (in 2-D, the perpendicular of
+    the other row). Non-finite where ``E`` is singular."""
+    rows = E.unbind(2)
     if len(rows) == 2:
-        cols = [torch.stack([rows[1][..., 1], -rows[1][..., 0]], -1),
-                torch.stack([-rows[0][..., 1], rows[0][..., 0]], -1)]
+        cols = [torch.stack([rows[1][1], -rows[1][0]]), torch.stack([-rows[0][1], rows[0][0]])]
     else:
-        cols = [torch.linalg.cross(rows[(i + 1) % 3], rows[(i + 2) % 3], dim=-1)
+        cols = [torch.linalg.cross(rows[(i + 1) % 3], rows[(i + 2) % 3], dim=0)
                 for i in range(3)]
-    det = (rows[0] * cols[0]).sum(-1, keepdim=True)
-    return sum(e[..., i, None] * col for i, col in enumerate(cols)) / det
+    return sum(e[:, i] * col for i, col in enumerate(cols)) / dot(rows[0], cols[0])
 
 
 def _row_space_solve(E: Tensor, r: Tensor) -> Tensor:
-    """``E^T (E E^T)^{-1} r`` for ``E`` ``[..., m, d]`` of ``m`` = 1, 2 rows, ``r`` ``[..., m]``:
-    the minimal-norm ``u`` with ``E u = r``. Non-finite where the rows are dependent."""
-    rows = E.unbind(-2)
-    gram = [[(x * y).sum(-1) for y in rows] for x in rows]
-    adj, det = _gram_adjugate(gram)
-    weights = [sum(a * r[..., t] for t, a in enumerate(adj_s)) / det for adj_s in adj]
-    return sum(w.unsqueeze(-1) * row for w, row in zip(weights, rows, strict=True))
+    """``E^T (E E^T)^{-1} r`` ``[d, ...]`` for ``m`` = 1, 2 rows ``E`` ``[d, ..., m, ...]`` (the
+    row index at dimension 2), ``r`` ``[..., m, ...]``: the minimal-norm ``u`` with ``E u = r``.
+    Non-finite where the rows are dependent."""
+    rows = E.unbind(2)
+    adj, det = _gram_adjugate([[dot(x, y) for y in rows] for x in rows])
+    weights = [sum(a * r[:, t] for t, a in enumerate(adj_s)) / det for adj_s in adj]
+    return sum(w * row for w, row in zip(weights, rows, strict=True))
 
 
 def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor, ball: bool) -> Tensor:
-    """Candidate points ``[M, C, d]`` for the least-violation problem ``min t`` s.t.
-    ``A u <= b + t lin, ||u|| <= radius`` (:func:`_least_violation`; natural layout: ``A``
-    ``[M, k, d]`` unit rows, ``b``, ``lin`` ``[M, k]``, the unrelaxed rows, ``lin = 0``, last;
-    ``ball``: the bound is the norm's, not the box's rows).
+    """Candidate points ``[d, C, M]`` for the least-violation problem ``min t`` s.t.
+    ``A u <= b + t lin, ||u|| <= radius`` (:func:`_least_violation`: ``A`` ``[d, k, M]`` unit
+    rows, ``b``, ``lin`` ``[k, M]``, the unrelaxed rows, ``lin = 0``, last; ``ball``: the bound
+    is the norm's, not the box's rows).
 
     It is a linear program in ``(u, t)`` with the ball, so some optimum is an extreme point of
     the optimal set: either a vertex where ``d + 1`` rows are active, the relaxed ones at the
@@ -429,67 +430,64 @@ def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor, ball: b
     ``u = 0``, which is always a candidate (the unrelaxed box rows have ``b > 0``); the caller
     certifies the result.
     """
-    M, k, d = A.shape
-    points = [A.new_zeros(M, 1, d)]
+    d, k, M = A.shape
+    points = [A.new_zeros(d, 1, M)]
     for m in range(1, min(k, d + 1) + 1):
         if m <= d and not ball:
             continue
         # [C, m], a constant under torch.compile
         S = torch.tensor(list(itertools.combinations(range(k), m)), device=A.device)
-        a0, b0, w0 = A[:, S[:, 0]], b[:, S[:, 0]], lin[:, S[:, 0]]  # [M, C, d], [M, C]
-        a_j, b_j, w_j = A[:, S[:, 1:]], b[:, S[:, 1:]], lin[:, S[:, 1:]]
-        E = w0[..., None, None] * a_j - w_j.unsqueeze(-1) * a0.unsqueeze(2)  # [M, C, m-1, d]
-        e = w0.unsqueeze(-1) * b_j - w_j * b0.unsqueeze(-1)  # [M, C, m-1]
+        a0, b0, w0 = A[:, S[:, 0]], b[S[:, 0]], lin[S[:, 0]]  # [d, C, M], [C, M]
+        a_j, b_j, w_j = A[:, S[:, 1:]], b[S[:, 1:]], lin[S[:, 1:]]  # [d, C, m-1, M], [C, m-1, M]
+        E = w0.unsqueeze(1) * a_j - w_j * a0.unsqueeze(2)  # [d, C, m-1, M]
+        e = w0.unsqueeze(1) * b_j - w_j * b0.unsqueeze(1)  # [C, m-1, M]
         ok = w0 > 0
         if m == d + 1:  # a vertex
             u = _solve_square(E, e)
-            points.append(torch.where((ok & torch.isfinite(u).all(-1)).unsqueeze(-1), u, 0))
+            points.append(torch.where(ok & torch.isfinite(u).all(0), u, 0))
             continue
         # on the sphere: c the tie set's minimal-norm point, rho the radius of its slice
         if m > 1:
             c = _row_space_solve(E, e)
-            ok = ok & torch.isfinite(c).all(-1)
+            ok = ok & torch.isfinite(c).all(0)
         else:
             c = torch.zeros_like(a0)
-        rho = (radius[:, None] ** 2 - (c * c).sum(-1)).clamp_min(0).sqrt().unsqueeze(-1)
+        rho = (radius**2 - dot(c, c)).clamp_min(0).sqrt()
         if m == d:  # the tie set is a line: its direction spans E's null space
-            v = (torch.stack([-E[..., 0, 1], E[..., 0, 0]], -1) if d == 2
-                 else torch.linalg.cross(E[..., 0, :], E[..., 1, :]))
+            v = (torch.stack([-E[1, :, 0], E[0, :, 0]]) if d == 2
+                 else torch.linalg.cross(E[:, :, 0], E[:, :, 1], dim=0))
             steps = [v, -v]
         else:  # least common value: along minus the first row's normal, within the tie set
-            steps = [-(a0 - _row_space_solve(E, (E * a0.unsqueeze(2)).sum(-1))) if m > 1
-                     else -a0]
+            steps = [-(a0 - _row_space_solve(E, dot(E, a0.unsqueeze(2)))) if m > 1 else -a0]
         for step in steps:
-            length = step.norm(dim=-1, keepdim=True)
-            use = (ok & (length.squeeze(-1) > _MIN_DET[A.dtype])).unsqueeze(-1)
+            length = dot(step, step).sqrt()
+            use = ok & (length > _MIN_DET[A.dtype])
             points.append(torch.where(use, c + rho * step / length.clamp_min(1e-300), 0))
     return torch.cat(points, 1)
 
 
 def _violation_bound(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Tensor,
                      chunk_size: int, ball: bool) -> Tensor:
-    """``t`` ``[M]`` at the best of :func:`_violation_points` (component-first ``A`` ``[d, k,
-    M]``, ``b``, ``lin`` ``[k, M]``): an upper bound on the least violation, equal to it unless
-    the optimum is degenerate. A point is first brought into the ball; it counts if it satisfies
-    the unrelaxed rows within ``tol`` ``[M]``."""
-    A_n, b_n, lin_n = A.permute(2, 1, 0), b.T, lin.T
-    M, k, d = A_n.shape
+    """``t`` ``[M]`` at the best of :func:`_violation_points` (``A`` ``[d, k, M]``, ``b``,
+    ``lin`` ``[k, M]``): an upper bound on the least violation, equal to it unless the optimum
+    is degenerate. A point is first brought into the ball; it counts if it satisfies the
+    unrelaxed rows within ``tol`` ``[M]``."""
+    d, k, M = A.shape
     if k == 0:  # the ball alone is never empty
         return b.new_zeros(M)
     points = 1 + 2 * sum(math.comb(k, m) for m in range(1, d + 1)) + math.comb(k, d + 1)
-    relaxed = lin_n > 0
-    scale = torch.where(relaxed, lin_n, 1)
+    relaxed = lin > 0
+    scale = torch.where(relaxed, lin, 1)
     bounds = []
-    step = max(1, chunk_size // (points * k))  # the [M, points, k] row values bound the memory
+    step = max(1, chunk_size // (points * k))  # the [points, k, M] row values bound the memory
     for i in range(0, M, step):
         part = slice(i, i + step)
-        u = _violation_points(A_n[part], b_n[part], lin_n[part], radius[part], ball)
-        u = u * (radius[part, None, None] / u.norm(dim=-1, keepdim=True)).clamp(max=1)
-        # [M, C, k], elementwise (a bmm would be an extern call under compile)
-        excess = (u.unsqueeze(2) * A_n[part].unsqueeze(1)).sum(-1) - b_n[part].unsqueeze(1)
-        t = torch.where(relaxed[part, None], excess / scale[part, None], -math.inf).amax(-1)
-        hard = torch.where(relaxed[part, None], -math.inf, excess).amax(-1)
-        bounds.append(torch.where(hard <= tol[part, None], t, math.inf).amin(-1))
+        u = _violation_points(A[..., part], b[:, part], lin[:, part], radius[part], ball)
+        u = u * (radius[part] / dot(u, u).sqrt()).clamp(max=1)
+        excess = dot(u.unsqueeze(2), A[:, None, :, part]) - b[:, part]  # [C, k, M]
+        t = torch.where(relaxed[:, part], excess / scale[:, part], -math.inf).amax(1)
+        hard = torch.where(relaxed[:, part], -math.inf, excess).amax(1)
+        bounds.append(torch.where(hard <= tol[part], t, math.inf).amin(0))
     return torch.cat(bounds).clamp_min(0)
 
 
@@ -597,13 +595,15 @@ def _repair(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, ch
     return u, empty, sets, sphere, t, missed, fine
 
 
-def _relaxation_weights(relax_weight: Tensor | None, ids: Tensor, k_lin: int, k: int,
-                        like: Tensor) -> Tensor:
-    """Each row's relaxation weight ``[k, M]`` for the instances ``ids`` ``[M]``:
-    ``relax_weight``'s ``[k_lin, N]`` (default 1) on the linear rows, 0 on the box's."""
-    weight = (like.new_ones(k_lin, len(ids)) if relax_weight is None
-              else relax_weight.detach().to(like.dtype)[:, ids])
-    return torch.cat([weight, weight.new_zeros(k - k_lin, len(ids))])
+def _gathered(prepared: Sequence[Tensor], relax_weight: Tensor | None, ids: Tensor, k_lin: int
+              ) -> tuple[list[Tensor], Tensor]:
+    """The prepared instances ``ids`` ``[M]`` and each of their rows' relaxation weight
+    ``[k, M]``: ``relax_weight``'s ``[k_lin, N]`` (default 1) on the linear rows, 0 on the
+    box's."""
+    x = [p[..., ids] for p in prepared]
+    weight = (x[2].new_ones(k_lin, len(ids)) if relax_weight is None
+              else relax_weight.detach().to(x[2].dtype)[:, ids])
+    return x, torch.cat([weight, weight.new_zeros(x[1].shape[1] - k_lin, len(ids))])
 
 
 def _written(solution: Sequence[Tensor], ids: Tensor, u: Tensor, empty: Tensor, sets: Tensor,
@@ -619,21 +619,17 @@ def _written(solution: Sequence[Tensor], ids: Tensor, u: Tensor, empty: Tensor, 
             relaxation.index_copy(0, ids, relax.to(relaxation.dtype))]
 
 
-def _repaired(solution: Sequence[Tensor], prepared: Sequence[Tensor], relax_weight: Tensor | None,
-              ids: Tensor, real: Tensor, k_lin: int, chunk_size: int
+def _repaired(solution: Sequence[Tensor], x: Sequence[Tensor], lin: Tensor, ids: Tensor,
+              real: Tensor, chunk_size: int, ball: bool
               ) -> tuple[list[Tensor], Tensor, Tensor, Tensor]:
-    """:func:`_repair` of the instances ``ids`` ``[M]`` of a pass over ``prepared``, written
-    into its ``solution`` (:func:`_written`): one graph under ``compile``, gathers and writes
-    included (eager, they were ~40 small operations, ~0.4 ms a call). ``real`` ``[M]`` marks
-    the ids that are not padding: a padded duplicate gets no gradient. Also returns, per id,
-    which ``t`` the certificate rejected, ``t`` and the fine tolerance (for
-    :func:`_bisected`)."""
-    x = [p[..., ids] for p in prepared]
-    k = x[1].shape[1]
-    lin = _relaxation_weights(relax_weight, ids, k_lin, k, x[2])
-    u, empty, sets, sphere, t, missed, fine = _repair(*x, lin, chunk_size, k == k_lin)
+    """:func:`_repair` of the gathered instances ``x`` (:func:`_gathered`, ``ids`` ``[M]``),
+    written into a pass's ``solution`` (:func:`_written`): one graph under ``compile`` (with the
+    gathers in it too, every loop read them indirectly: ~20% slower). ``real`` ``[M]`` marks the
+    ids that are not padding: a padded duplicate passes no gradient on. Also returns, per id,
+    which ``t`` the certificate rejected, ``t`` and the fine tolerance (for :func:`_bisected`)."""
+    u, empty, sets, sphere, t, missed, fine = _repair(*x, lin, chunk_size, ball)
     u = torch.where(real, u, u.detach())
-    return _written(solution, ids, u, empty, sets, sphere, t, k), missed, t, fine
+    return _written(solution, ids, u, empty, sets, sphere, t, x[1].shape[1]), missed, t, fine
 
 
 def _bisected_into(solution: Sequence[Tensor], prepared: Sequence[Tensor],
@@ -641,13 +637,11 @@ def _bisected_into(solution: Sequence[Tensor], prepared: Sequence[Tensor],
                    chunk_size: int) -> list[Tensor]:
     """The instances ``ids`` whose least violation :func:`_repaired` missed (degenerate optima,
     rare), by :func:`_bisected` from its bound ``hi``, written into ``solution``."""
-    x = [p[..., ids] for p in prepared]
-    k = x[1].shape[1]
-    lin = _relaxation_weights(relax_weight, ids, k_lin, k, x[2])
+    x, lin = _gathered(prepared, relax_weight, ids, k_lin)
     with torch.no_grad():
         t, sets, sphere = _bisected(*(p.detach() for p in x), lin, hi, fine, chunk_size)
     u = _closed_form(x[0], x[1], x[2] + t * lin, x[3], sets, sphere)
-    return _written(solution, ids, u, torch.ones_like(sphere), sets, sphere, t, k)
+    return _written(solution, ids, u, torch.ones_like(sphere), sets, sphere, t, x[1].shape[1])
 
 
 def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None,
@@ -835,9 +829,10 @@ def finish(
         ids = torch.cat([fix, fix[-1:].expand(pad)])  # whole buckets
         real = torch.arange(len(ids), device=ids.device) < len(fix)
         run = compiled(_repaired) if compile else _repaired
+        ball = prepared[1].shape[1] == k_lin
         for part, part_real in zip(ids.split(bucket), real.split(bucket), strict=True):
-            solution, missed, t, fine = run(solution, prepared, relax_weight, part, part_real,
-                                            k_lin, chunk_size)
+            x, lin = _gathered(prepared, relax_weight, part, k_lin)
+            solution, missed, t, fine = run(solution, x, lin, part, part_real, chunk_size, ball)
             if missed.any():
                 solution = _bisected_into(solution, prepared, relax_weight, part[missed],
                                           t[missed], fine[missed], k_lin, chunk_size)
