@@ -14,6 +14,7 @@ whose innermost dimensions held 2 to 8 elements (scalar code, 3.2 ms for 4,096 t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -165,17 +166,21 @@ def _neighbour_slots(x: Tensor) -> Tensor:
     return off_diagonal(x.unsqueeze(1).expand(c, n, n, *batch), len(batch)).movedim(2, 1)
 
 
-def _as_qp_rows(row: Tensor, b: Tensor, in_domain: Tensor, seen: Tensor, a_max: Tensor
+def _as_qp_rows(row: Tensor, b: Tensor, in_domain: Tensor, seen: Tensor | None, a_max: Tensor
                 ) -> tuple[Tensor, Tensor, Tensor]:
     """A group's rows ``[d, k, ...]``, ``[k, ...]`` as the QP reads them: outside the barrier's
-    domain the row demands full acceleration away from the entity; an unseen row is ``0 a <= 1``.
-    Also whether a seen row is out of its domain, as a float ``[...]`` (a max over the group)."""
+    domain the row demands full acceleration away from the entity; an unseen row is ``0 a <= 1``
+    (``seen`` ``None``: every row is seen). Also whether a seen row is out of its domain, as a
+    float ``[...]`` (a max over the group)."""
+    def shown(x: Tensor, unseen: float) -> Tensor:
+        return x if seen is None else torch.where(seen, x, unseen)
+
     # per component, so that both flags are only used at b's shape: compiled, they then stay in
     # registers instead of going through memory as bool tensors
     unit = 1 / norm(row).clamp_min(1e-12)
-    row = torch.stack([torch.where(seen, torch.where(in_domain, r, r * unit), 0) for r in row])
-    b = torch.where(seen, torch.where(in_domain, b, -a_max), 1)
-    return row, b, torch.where(seen & ~in_domain, 1.0, 0.0).amax(0)
+    row = torch.stack([shown(torch.where(in_domain, r, r * unit), 0) for r in row])
+    b = shown(torch.where(in_domain, b, -a_max), 1)
+    return row, b, shown(torch.where(in_domain, 0.0, 1.0), 0).amax(0)
 
 
 def component_rows(
@@ -199,8 +204,14 @@ def component_rows(
     cfg = config
     full = torch.tensor(a_max, dtype=position.dtype, device=position.device)
     braking = cfg.braking_fraction * full
-    # agents that do not run the shield see nothing: their rows are all 0 a <= 1
-    runs = True if noncooperative is None else ~noncooperative
+    def seen(gap: Tensor) -> Tensor | None:
+        """Rows within the sensing radius, of agents that run the shield (``None``: all; a
+        flag that is always true would still be computed and stored when compiled)."""
+        near = None if math.isinf(cfg.sensing_radius) else gap <= cfg.sensing_radius
+        if noncooperative is None:  # else those agents see nothing: their rows are all 0 a <= 1
+            return near
+        return ~noncooperative if near is None else near & ~noncooperative
+
     rows, rhs, weights, gaps, out = [], [], [], [], position.new_zeros(n, *batch)
 
     if n > 1:
@@ -226,7 +237,7 @@ def component_rows(
             b, ok = torch.where(other_nc, b_nc, b), torch.where(other_nc, ok_nc, ok)
             weight = torch.where(other_nc, cfg.fallback_weight, weight)
         gap = norm(dp) - 2 * agent_radius
-        row, b, group_out = _as_qp_rows(row, b, ok, (gap <= cfg.sensing_radius) & runs, full)
+        row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), weights.append(weight), gaps.append(gap)
         out = torch.maximum(out, group_out)
 
@@ -237,7 +248,7 @@ def component_rows(
         row, b, _, ok = pair_barrier(dp, dv, agent_radius + radius + cfg.d_s + cfg.margin,
                                      braking, cfg.gamma, cfg.barrier)
         gap = norm(dp) - agent_radius - radius
-        row, b, group_out = _as_qp_rows(row, b, ok, (gap <= cfg.sensing_radius) & runs, full)
+        row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), gaps.append(gap)
         weights.append(torch.full_like(b, cfg.fallback_weight))
         out = torch.maximum(out, group_out)
@@ -257,7 +268,7 @@ def component_rows(
         gap = torch.cat([arena_half_size - position, arena_half_size + position]) - agent_radius
         row, b, _, ok = wall_barrier(normal, gap, velocity.unsqueeze(1), braking,
                                      cfg.d_s + cfg.margin, cfg.gamma, cfg.barrier)
-        row, b, group_out = _as_qp_rows(row, b, ok, (gap <= cfg.sensing_radius) & runs, full)
+        row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), weights.append(torch.full_like(b, cfg.fallback_weight))
         out = torch.maximum(out, group_out)
 
