@@ -617,14 +617,9 @@ def test_no_rows() -> None:
         torch.testing.assert_close(box, torch.full_like(u, 2.0))
 
 
-@pytest.mark.parametrize("rows", [8, 16])
-def test_compiled_solver_matches_eager(rows: int) -> None:
-    """``compile=True`` runs the same search, closed form and certificate through
-    ``torch.compile``: same active sets and flags, actions equal to float32 round-off, gradients
-    equal (d = 2; 8 rows: the unrolled plane search, 16: the batched one; the float64 re-search
-    and the fallback stay eager)."""
-    inst = [torch.as_tensor(x, dtype=F32) for x in make_instances("many", "norm", 2, 2_000, seed=7)]
-    inst[1], inst[2] = inst[1][:, :rows], inst[2][:, :rows]
+def _eager_and_compiled(inst: list[torch.Tensor]) -> tuple[list, list]:
+    """Eager and compiled solutions of ``inst`` (``u_hat, A, b, a_max``) and the gradients of
+    a fixed weighting of each one's actions w.r.t. ``u_hat, A, b``."""
     solutions, grads = [], []
     for compile in (False, True):
         u, A, b = (x.clone().requires_grad_() for x in inst[:3])
@@ -633,7 +628,17 @@ def test_compiled_solver_matches_eager(rows: int) -> None:
         (sol.action * weights).sum().backward()
         solutions.append(sol)
         grads.append([u.grad, A.grad, b.grad])
-    eager, compiled = solutions
+    return solutions, grads
+
+
+@pytest.mark.parametrize("rows", [8, 16])
+def test_compiled_solver_matches_eager(rows: int) -> None:
+    """``compile=True`` runs the same search, closed form and certificate through
+    ``torch.compile``: same active sets and flags, actions equal to float32 round-off, gradients
+    equal (d = 2; 8 rows: the unrolled plane search, 16: the batched one)."""
+    inst = [torch.as_tensor(x, dtype=F32) for x in make_instances("many", "norm", 2, 2_000, seed=7)]
+    inst[1], inst[2] = inst[1][:, :rows], inst[2][:, :rows]
+    (eager, compiled), grads = _eager_and_compiled(inst)
     assert torch.equal(eager.infeasible, compiled.infeasible)
     assert torch.equal(eager.active_rows, compiled.active_rows)
     assert torch.equal(eager.norm_active, compiled.norm_active)
@@ -650,15 +655,7 @@ def test_compiled_repair_matches_eager() -> None:
     padded duplicate that passed its gradient on would double its instance's."""
     inst = [torch.as_tensor(x, dtype=F32) for x in make_instances("infeasible", "norm", 2, 40,
                                                                   seed=3)]
-    solutions, grads = [], []
-    for compile in (False, True):
-        u, A, b = (x.clone().requires_grad_() for x in inst[:3])
-        sol = solve_safety_qp(u, A, b, a_max=inst[3], compile=compile)
-        weights = torch.linspace(-1, 1, sol.action.numel()).view_as(sol.action)
-        (sol.action * weights).sum().backward()
-        solutions.append(sol)
-        grads.append([u.grad, A.grad, b.grad])
-    eager, compiled = solutions
+    (eager, compiled), grads = _eager_and_compiled(inst)
     assert eager.infeasible.all()
     for field in ("infeasible", "active_rows", "norm_active"):
         assert torch.equal(getattr(eager, field), getattr(compiled, field))

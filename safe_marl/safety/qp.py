@@ -734,8 +734,8 @@ def solve_safety_qp(
             and then the screening, search, closed form and float32 certificate (inductor fuses
             their elementwise operations into a few loops, which also removes most
             per-operation dispatch: faster at every batch size; one compile of ~20-60 s per row
-            count, dimension, dtype and bound; needs a C++ compiler on CPU). The rare repaired
-            instances stay eager.
+            count, dimension, dtype and bound; needs a C++ compiler on CPU). The repaired
+            instances run as a third graph, in padded buckets (:func:`finish`).
         relax_weight: ``[*B, k]`` positive weights of the least-violation fallback (default 1):
             an infeasible instance relaxes normalised row ``i`` by ``t w_i`` with the smallest
             feasible ``t``, so rows with small weights give way last.
