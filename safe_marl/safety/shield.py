@@ -129,7 +129,7 @@ def _agent_outputs(
     """:meth:`CBFSafetyFilter.forward`'s outputs, each ``[*B, n, ...]``, from the solution's
     agent-major fields (instance ``i * envs + e``: ``action`` ``[N, d]``, flags ``[N]``), the
     bounded nominal actions ``[d, N]`` and ``out_of_domain`` ``[n, envs]``: one graph under
-    ``compile`` (eager, these ~30 small operations took ~0.3 ms at 4,096 envs)."""
+    ``compile`` (at 4,096 envs these ~30 small operations take 0.11 ms eager, 0.07 ms compiled)."""
     n = out_of_domain.shape[0]
     # component-first norms: over a trailing dimension of 2 one takes ~0.2 ms at 8,192
     correction = norm(action.T - nominal)
