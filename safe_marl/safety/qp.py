@@ -383,10 +383,10 @@ def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, s
 
 
 # The least-violation candidates are component-first like the rest (``[d, C, M]``, instances
-# innermost: compiled, the loops vectorise over the instances; in the natural ``[M, C, d]``
-# layout they ran as scalar loops over 2 components) and their tiny linear systems, ``d`` = 2, 3
-# unknowns, are spelled out elementwise, where batched LAPACK calls looped over the matrices one
-# by one: the compiled repair of 16 instances took ~0.4 ms with them, ~0.2 ms now.
+# innermost, so that compiled loops vectorise over the instances) and their tiny linear systems,
+# ``d`` = 2, 3 unknowns, are spelled out elementwise: batched LAPACK calls looped over the
+# matrices one by one. The compiled repair of 16 instances took 0.39-0.59 ms with LAPACK,
+# 0.21-0.25 ms elementwise in the natural ``[M, C, d]`` layout, 0.20-0.24 ms now.
 
 
 def _solve_square(E: Tensor, e: Tensor) -> Tensor:
@@ -656,7 +656,7 @@ def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | No
     u_c, A_c, b_c, r_c = (x.to(torch.float64) for x in (u_hat, A, b, radius))
     # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1. A row and
     # its right side are scaled alike, so the scale needs only the input's precision: float64
-    # square roots and divisions took ~40% of this graph at 8 float32 rows
+    # square roots and divisions took ~30% of this graph at 8 float32 rows
     square = dot(A, A)
     keep = square > 0 if row_mask is None else row_mask & (square > 0)
     scale = torch.where(keep, square, 1).rsqrt().to(torch.float64)  # zero rows: no NaN gradient
@@ -833,8 +833,9 @@ def finish(
         for part, part_real in zip(ids.split(bucket), real.split(bucket), strict=True):
             x, lin = _gathered(prepared, relax_weight, part, k_lin)
             solution, missed, t, fine = run(solution, x, lin, part, part_real, chunk_size, ball)
-            if missed.any():
-                solution = _bisected_into(solution, prepared, relax_weight, part[missed],
-                                          t[missed], fine[missed], k_lin, chunk_size)
+            redo = missed & part_real  # a padded duplicate's gradient would count twice
+            if redo.any():
+                solution = _bisected_into(solution, prepared, relax_weight, part[redo], t[redo],
+                                          fine[redo], k_lin, chunk_size)
     action, infeasible, active_rows, norm_active, relaxation = solution
     return QPSolution(action, infeasible.bool(), active_rows, norm_active.bool(), relaxation)
