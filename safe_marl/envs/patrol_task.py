@@ -11,7 +11,7 @@ import math
 import torch
 from torch import Tensor
 
-from safe_marl.components import from_components, pairs_first, to_components
+from safe_marl.components import from_components, norm, pairs_first, to_components
 from safe_marl.envs.physics import off_diagonal
 
 #: candidate points drawn per round of :func:`_place_discs`
@@ -204,8 +204,8 @@ def _place_discs(
             draw = torch.rand(d, batch, _DRAWS_AT_ONCE, generator=generator,
                               device=placed_p.device, dtype=placed_p.dtype)
             candidates = (draw * 2 - 1) * limit
-            centre = sum((c.unsqueeze(-1) - p.unsqueeze(-2)) ** 2
-                         for c, p in zip(candidates, placed, strict=True)).sqrt()
+            centre = norm([c.unsqueeze(-1) - p.unsqueeze(-2)
+                           for c, p in zip(candidates, placed, strict=True)])
             clear = (centre - placed_r.unsqueeze(-2) - radius > clearance).all(-1)
             first_clear = clear.int().argmax(-1, keepdim=True)  # the first clear draw
             found = todo & clear.any(-1)
