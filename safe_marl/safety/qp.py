@@ -612,7 +612,9 @@ def _written(solution: Sequence[Tensor], ids: Tensor, u: Tensor, empty: Tensor, 
     ``ids`` ``[M]`` replaced: solution ``u`` ``[d, M]``, ``empty``, active ``sets`` ``[d, M]``
     (``k`` = empty slot), sphere flags and relaxation ``[M]``."""
     action, infeasible, active_rows, norm_active, relaxation = solution
-    return [action.index_copy(0, ids, u.T.to(action.dtype)),
+    # written along the pass's layout ([N, d] viewing [d, N]): the outputs then keep one set of
+    # strides whether or not a repair ran, so the graphs that read them compile once
+    return [action.T.index_copy(1, ids, u.to(action.dtype)).T,
             infeasible.index_copy(0, ids, empty.to(infeasible.dtype)),
             active_rows.index_copy(0, ids, (sets < k).sum(0)),
             norm_active.index_copy(0, ids, sphere.to(norm_active.dtype)),
