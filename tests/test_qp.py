@@ -665,6 +665,19 @@ def test_compiled_repair_matches_eager() -> None:
         torch.testing.assert_close(g_compiled, g_eager, rtol=1e-4, atol=1e-3)
 
 
+def test_action_layout_does_not_depend_on_repairs() -> None:
+    """Repaired instances are written into the pass's layout: a caller compiled on the action's
+    strides (the shield's outputs graph, the env's step) then compiles once, not once more for
+    the steps where some agent's rows were infeasible."""
+    solutions = [solve_safety_qp(*(torch.as_tensor(x, dtype=F32) for x in inst[:3]),
+                                 a_max=torch.as_tensor(inst[3], dtype=F32))
+                 for inst in (make_instances(case, "norm", 2, 40, seed=3)
+                              for case in ("many", "infeasible"))]
+    assert not solutions[0].infeasible.any() and solutions[1].infeasible.all()
+    assert solutions[0].action.shape == solutions[1].action.shape
+    assert solutions[0].action.stride() == solutions[1].action.stride()
+
+
 @pytest.mark.parametrize("case", ["many", "near_parallel", "infeasible"])
 @pytest.mark.parametrize("dtype", [F64, F32])
 def test_unrolled_plane_search_finds_the_same_active_sets(case: str, dtype: torch.dtype) -> None:
