@@ -39,7 +39,7 @@ from hypothesis.extra import numpy as hnp
 from scipy.optimize import nnls
 
 from safe_marl.safety import qp
-from safe_marl.safety.qp import _search, solve_safety_qp
+from safe_marl.safety.qp import _search, prepare_instances, solve_safety_qp
 from safe_marl.safety.reference import solve_reference
 
 F64, F32 = torch.float64, torch.float32
@@ -687,7 +687,8 @@ def test_unrolled_plane_search_finds_the_same_active_sets(case: str, dtype: torc
     float64 re-search (eager here: it is the same code either way)."""
     u, A, b, a_max = (torch.as_tensor(x, dtype=dtype)
                       for x in make_instances(case, "norm", 2, 2_000, seed=11))
-    args = (u.T.contiguous(), A.permute(2, 1, 0).contiguous(), b.T.contiguous(), a_max)
+    args = [x.to(dtype) for x in prepare_instances(u.T, A.permute(2, 1, 0), b.T, None, a_max,
+                                                   "norm")]
     batched, unrolled = _search(*args, 1e-9), _search(*args, 1e-9, unroll=True)
     assert (batched[0] < A.shape[1]).any(0).float().mean() > 0.5  # rows were active
     for x, y in zip(batched, unrolled, strict=True):

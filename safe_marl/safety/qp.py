@@ -166,18 +166,24 @@ def _hyperplane_basis(a: Tensor) -> Tensor:
     return torch.stack([t1, torch.linalg.cross(a, t1, dim=0)])
 
 
-def _unit_rows(A: Tensor, b: Tensor, tol: Tensor, rows_in: Tensor | None
-               ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Normalised rows ``A`` ``[d, k, *B]``, ``b`` ``[k, *B]`` (the hyperplane frames assume unit
-    normals), which rows count (``rows_in`` and a non-zero normal) and whether the rows with a
-    zero normal, the constants ``0 <= b``, all hold."""
+def _unit_rows(A: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """Rows ``A`` ``[d, k, *B]``, ``b`` ``[k, *B]`` scaled to unit normals, as :func:`_project`
+    takes them; a row whose normal is below ``eps`` becomes the constant ``0 <= b`` (its right
+    side unscaled)."""
     eps = _MIN_DET[A.dtype] ** 0.5
     norm = dot(A, A).sqrt()
-    live = norm > eps
-    flat = ~live if rows_in is None else ~live & rows_in
-    live = live if rows_in is None else live & rows_in
-    holds = torch.where(flat, -b, -math.inf).amax(0) <= tol  # float: see _is_feasible
-    return A / norm.clamp_min(eps), b / norm.clamp_min(eps), live, holds
+    live, norm = norm > eps, norm.clamp_min(eps)
+    return torch.where(live, A / norm, 0), torch.where(live, b / norm, b)
+
+
+def _live_rows(A: Tensor, b: Tensor, tol: Tensor, rows_in: Tensor | None
+               ) -> tuple[Tensor, Tensor]:
+    """Which of the unit or zero rows ``A`` ``[d, k, *B]`` count (``rows_in`` and a non-zero
+    normal) and whether the zero rows, the constants ``0 <= b`` ``[k, *B]``, all hold."""
+    nonzero = dot(A, A) > 0  # compiled, ``== 0`` made the whole pass ~2x slower
+    live = nonzero if rows_in is None else nonzero & rows_in
+    flat = ~nonzero if rows_in is None else ~nonzero & rows_in
+    return live, torch.where(flat, -b, -math.inf).amax(0) <= tol  # float: see _is_feasible
 
 
 def _restrict(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, a: Tensor, beta: Tensor
@@ -232,15 +238,16 @@ def _project(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
              ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Project ``u_hat`` onto ``{A u <= b, ||u|| <= radius}`` exactly (call without autograd).
 
-    Component-first: ``u_hat`` ``[d, *B]`` (``d >= 2``), ``A`` ``[d, k, *B]``, ``b``
-    ``[k, *B]``, ``radius`` and ``tol`` ``[*B]``; ``rows_in`` (bool, broadcastable to
-    ``[k, *B]``) selects the rows that count. With ``u_j`` the projection onto the ball and rows
-    ``0..j``, ``u_j = u_{j-1}`` if that satisfies row ``j``; otherwise row ``j`` is active at
-    ``u_j``, which then solves the problem restricted to row ``j``'s hyperplane with rows
-    ``0..j-1``; if that is empty, so is the whole set. The restricted problems do not depend on
-    ``u_j`` (recursively, down to intervals); only the choice runs row by row: ``O(k^d)``
-    elementwise work per instance, no index bookkeeping (it would not fuse under
-    ``torch.compile``). ``tol`` only judges emptiness; a row counts as violated when it is,
+    Component-first: ``u_hat`` ``[d, *B]`` (``d >= 2``), ``A`` ``[d, k, *B]`` with unit or zero
+    rows (:func:`prepare_instances`, :func:`_unit_rows`: the hyperplane frames assume unit
+    normals), ``b`` ``[k, *B]``, ``radius`` and ``tol`` ``[*B]``; ``rows_in`` (bool,
+    broadcastable to ``[k, *B]``) selects the rows that count. With ``u_j`` the projection onto
+    the ball and rows ``0..j``, ``u_j = u_{j-1}`` if that satisfies row ``j``; otherwise row
+    ``j`` is active at ``u_j``, which then solves the problem restricted to row ``j``'s
+    hyperplane with rows ``0..j-1``; if that is empty, so is the whole set. The restricted
+    problems do not depend on ``u_j`` (recursively, down to intervals); only the choice runs row
+    by row: ``O(k^d)`` elementwise work per instance, no index bookkeeping (it would not fuse
+    under ``torch.compile``). ``tol`` only judges emptiness; a row counts as violated when it is,
     exactly.
 
     ``unroll`` (``d = 2``): solve the ``k`` restricted problems one by one on their ``j`` rows,
@@ -260,7 +267,7 @@ def _project(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
     rest = torch.full_like(u_hat[1:], k, dtype=torch.int32)  # its restricted problem's rows
     if k == 0:
         return u, torch.cat([first.unsqueeze(0), rest]), sphere, torch.ones_like(sphere)
-    A, b, live, feasible = _unit_rows(A, b, tol, rows_in)
+    live, feasible = _live_rows(A, b, tol, rows_in)
     if unroll and d == 2:
         restricted = [_restricted_line(u_hat, A, b, radius, tol, live, j) for j in range(k)]
     else:  # row j's restricted problem has the rows i < j and batch (j, *B)
@@ -309,7 +316,7 @@ def _restricted(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor
                                         len(sub_b))
         y = y.unsqueeze(0)
     else:
-        y, rows, sphere, ok = _project(y_hat, sub_A, sub_b, sub_r, tol, rows_in)
+        y, rows, sphere, ok = _project(y_hat, *_unit_rows(sub_A, sub_b), sub_r, tol, rows_in)
     lifted = beta * a + dot(y.unsqueeze(1), T)
     return lifted, rows, sphere, ok & (beta.abs() <= radius + tol)  # the plane meets the ball
 
