@@ -582,6 +582,27 @@ def test_degenerate_least_violation_is_bisected() -> None:
     assert sol.action.tolist() == pytest.approx([0.25, 0.3, 0.0], abs=1e-6)
 
 
+def test_least_violation_within_tolerance_is_certified() -> None:
+    """An empty instance from a shielded rollout (agent 0 at 4,096 envs, prepared rows): the
+    candidates' bound is the least violation up to rounding, ~1e-9 above the bisection's. It is
+    certified as it is, without the bisection (which took ~15 ms eagerly), and within the
+    feasibility tolerance of the bisected value."""
+    u = torch.tensor([[-0.6941800713539124], [-0.7198013663291931]], dtype=F64)
+    A = torch.tensor([[-0.3326462035954023, -0.9161156117293103, 0.9141785376631617,
+                       -0.12417163658649599, 1.0, 0.0, -1.0, -0.0],
+                      [0.9430516626984513, 0.4009139281059646, 0.40531170551695084,
+                       -0.9922607205150129, 0.0, 1.0, -0.0, -1.0]], dtype=F64).unsqueeze(-1)
+    b = torch.tensor([-0.038901619858947356, 0.30884510749116245, 0.02053461878093721,
+                      -0.019647193748302705, 0.529438316822052, 0.9242631793022156,
+                      1.0985981225967407, 0.6625853776931763], dtype=F64).unsqueeze(-1)
+    radius = torch.ones(1, dtype=F64)
+    lin = torch.tensor([1.0] + [0.10000000149011612] * 7, dtype=F64).unsqueeze(-1)
+    _, _, empty, t, missed, fine = qp._least_violation(u, A, b, radius, lin, 1 << 20, True)
+    assert empty.item() and not missed.item()
+    bisected = qp._bisect_violation(A, b, radius, lin, fine, t + 1e-6)
+    assert abs(float(t - bisected)) <= float(qp._tolerance(u, radius, qp._TOL[F64]))
+
+
 @pytest.mark.parametrize(("d", "bound", "k"), [(2, "norm", 8), (2, "box", 8), (3, "norm", 6),
                                                (3, "box", 4)])
 def test_least_violation_candidates_match_bisection(d: int, bound: str, k: int) -> None:

@@ -541,9 +541,11 @@ def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: T
     box rows: the bound is never relaxed).
 
     ``t`` comes from :func:`_violation_bound`, certified by one more feasibility test: the set
-    must be empty at ``t - delta``. The search at ``t = 0``, the relaxed search and that test run
-    as one batched :func:`_project` call. No data-dependent step, so that it compiles: instances
-    the test rejects (degenerate optima) are flagged for :func:`_bisected`.
+    must be empty at ``t - delta``, so ``t`` is the least violation to within ``delta``: no row is
+    relaxed by more than the feasibility tolerance beyond the least relaxation. The search at
+    ``t = 0``, the relaxed search and that test run as one batched :func:`_project` call. No
+    data-dependent step, so that it compiles: instances the test rejects (degenerate optima)
+    are flagged for :func:`_bisected`.
 
     Returns the active sets ``[d, M]`` and sphere flags of the (relaxed) projection, whether the
     unrelaxed set was empty, ``t`` (0 for the others), the flags and the fine tolerance, ``[M]``.
@@ -554,9 +556,12 @@ def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: T
     hi = _violation_bound(A, b, radius, lin, tol, chunk_size, ball)
     # the feasibility test accepts sets empty by up to its tolerance, so a t that undercuts the
     # least violation by that much may pass: two tolerances more make the relaxed set non-empty
-    # with interior (the final search always finds its projection); delta is well past it
+    # with interior (the final search always finds its projection); delta is well past it.
+    # And a t within the feasibility tolerance of the least counts as the least: exact optima
+    # the candidates miss by rounding (1e-11 to 2e-9 in 2-D rollouts) then pass, where the
+    # eager bisection took ~15 ms an instance
     relaxed = torch.where(lin > 0, lin, math.inf).amin(0)
-    delta = 4 * fine / relaxed.clamp_max(1)
+    delta = torch.maximum(4 * fine / relaxed.clamp_max(1), tol / lin.amax(0).clamp_min(1))
     sets, sphere, found = _relaxed_search(u_hat, A, b, radius, lin,
                                           torch.stack([torch.zeros_like(hi), hi + 2 * fine,
                                                        hi - delta]),
