@@ -614,7 +614,7 @@ def _gathered(prepared: Sequence[Tensor], relax_weight: Tensor | None, ids: Tens
     box's."""
     x = [p[..., ids] for p in prepared]
     weight = (x[2].new_ones(k_lin, len(ids)) if relax_weight is None
-              else relax_weight.detach().to(x[2].dtype)[:, ids])
+              else relax_weight.detach()[:, ids].to(x[2].dtype))
     return x, torch.cat([weight, weight.new_zeros(x[1].shape[1] - k_lin, len(ids))])
 
 
