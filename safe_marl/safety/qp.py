@@ -29,7 +29,8 @@ Infeasible instances (the rows and the bound have no common point) fall back to 
 maximal violation*: every normalised row (not the bound, norm or box: it stays hard) is relaxed
 by the smallest ``t >= 0`` that makes the problem feasible, and the relaxed QP is solved. That
 ``t`` is read off a finite set of candidate points (the extreme points an optimum can sit at) and
-certified by one feasibility test; the rare degenerate instance the test rejects is bisected.
+certified, to within the feasibility tolerance, by one feasibility test; the rare degenerate
+instance the test rejects is bisected.
 Such instances are flagged; the result is always finite.
 """
 
