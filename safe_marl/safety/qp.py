@@ -542,8 +542,9 @@ def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: T
     box rows: the bound is never relaxed).
 
     ``t`` comes from :func:`_violation_bound`, certified by one more feasibility test: the set
-    must be empty at ``t - delta``, so ``t`` is the least violation to within ``delta``: no row is
-    relaxed by more than the feasibility tolerance beyond the least relaxation. The search at
+    must be empty at ``t - delta``, so ``t`` exceeds the least violation by less than ``delta``
+    (and the two fine tolerances it adds): the larger of the fine tolerance's margin and the
+    feasibility tolerance over the largest weight. The search at
     ``t = 0``, the relaxed search and that test run as one batched :func:`_project` call. No
     data-dependent step, so that it compiles: instances the test rejects (degenerate optima)
     are flagged for :func:`_bisected`.
@@ -559,7 +560,7 @@ def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: T
     # least violation by that much may pass: two tolerances more make the relaxed set non-empty
     # with interior (the final search always finds its projection); delta is well past it.
     # And a t within the feasibility tolerance of the least counts as the least: exact optima
-    # the candidates miss by rounding (1e-11 to 2e-9 in 2-D rollouts) then pass, where the
+    # the candidates miss by rounding (6e-12 to 2e-9 in 2-D rollouts) then pass, where the
     # eager bisection took ~15 ms an instance
     relaxed = torch.where(lin > 0, lin, math.inf).amin(0)
     delta = torch.maximum(4 * fine / relaxed.clamp_max(1), tol / lin.amax(0).clamp_min(1))
