@@ -544,10 +544,10 @@ def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: T
     ``t`` comes from :func:`_violation_bound`, certified by one more feasibility test: the set
     must be empty at ``t - delta``, so ``t`` exceeds the least violation by less than ``delta``
     (and the two fine tolerances it adds): the larger of the fine tolerance's margin and the
-    feasibility tolerance over the largest weight. The search at
-    ``t = 0``, the relaxed search and that test run as one batched :func:`_project` call. No
-    data-dependent step, so that it compiles: instances the test rejects (degenerate optima)
-    are flagged for :func:`_bisected`.
+    feasibility tolerance over the largest weight (or 1). The search at ``t = 0``, the relaxed
+    search and that test run as one batched :func:`_project` call. No data-dependent step, so
+    that it compiles: instances the test rejects (degenerate optima) are flagged for
+    :func:`_bisected`.
 
     Returns the active sets ``[d, M]`` and sphere flags of the (relaxed) projection, whether the
     unrelaxed set was empty, ``t`` (0 for the others), the flags and the fine tolerance, ``[M]``.
