@@ -663,46 +663,59 @@ def _bisected_into(solution: Sequence[Tensor], prepared: Sequence[Tensor],
 def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None,
                       radius: Tensor, bound: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Instances ``[d, N]``, ``[d, k, N]``, ``[k, N]`` (and the mask), ``[N]`` (any strides) as
-    contiguous float64 unit rows, the box bound as ``2 d`` more rows (and no sphere):
+    contiguous unit rows in their own dtype, the box bound as ``2 d`` more rows (and no sphere):
     ``[d, N]``, ``[d, k', N]``, ``[k', N]``, ``[N]`` (differentiable). Its own graph under
     ``compile=True``: fused into the search, every read of a row from a transposed input would
-    be a strided gather."""
-    # the closed forms are evaluated in float64: two near-parallel rows divide by det ~ angle^2
-    # and cancel catastrophically in float32 (1e-2 errors at angle 1e-2)
-    u_c, A_c, b_c, r_c = (x.to(torch.float64) for x in (u_hat, A, b, radius))
-    # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1. A row and
-    # its right side are scaled alike, so the scale needs only the input's precision: float64
-    # square roots and divisions took ~30% of this graph at 8 float32 rows
+    be a strided gather. A float32 instance is searched as it comes out (its unit rows rounded
+    to float32, ~6e-8 of each row) and solved in float64 from the same rows (:func:`in_float64`).
+    """
+    # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1
     square = dot(A, A)
     keep = square > 0 if row_mask is None else row_mask & (square > 0)
-    scale = torch.where(keep, square, 1).rsqrt().to(torch.float64)  # zero rows: no NaN gradient
+    scale = torch.where(keep, square, 1).rsqrt()  # zero rows: no NaN gradient
     # per component, so that every use of ``keep`` has its [k, N] shape: compiled, one loop, and
     # the flag never goes through memory as a bool (see batch_pass)
-    A_c = torch.stack([torch.where(keep, a * scale, 0) for a in A_c])
-    b_c = torch.where(keep, b_c * scale, 1)
+    A_c = torch.stack([torch.where(keep, a * scale, 0) for a in A])
+    b_c, r_c = torch.where(keep, b * scale, 1), radius
     if bound == "box":  # the box is 2 d more rows, the sphere is off
-        d, N = u_c.shape
+        d, N = u_hat.shape
         eye = torch.eye(d, dtype=A_c.dtype, device=A_c.device).unsqueeze(-1).expand(d, d, N)
         A_c = torch.cat([A_c, eye, -eye], 1)
         b_c = torch.cat([b_c, r_c.expand(2 * d, N)])
         r_c = torch.full_like(r_c, math.inf)
-    return u_c.contiguous(), A_c.contiguous(), b_c.contiguous(), r_c.contiguous()
+    return u_hat.contiguous(), A_c.contiguous(), b_c.contiguous(), r_c.contiguous()
 
 
-def batch_pass(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, dtype: torch.dtype,
-               unroll: bool = False) -> tuple[Tensor, ...]:
-    """The pass over the whole prepared batch (:func:`prepare_instances`), searched in
-    ``dtype``, one graph under ``solve_safety_qp(compile=True)``: :class:`QPSolution`'s fields
-    flattened to ``[N, d]`` and ``[N]`` (the action differentiable, in ``dtype``; relaxation 0)
-    and which instances need the repair (an empty set, or a float32 active set that fails the
-    float64 certificate, :func:`finish`). Flags are int32: inductor stores bool tensors element
-    by element (an [8, 8192] bool output took 0.9 ms, an int32 one 0.02 ms)."""
+def in_float64(prepared: Sequence[Tensor]) -> list[Tensor]:
+    """:func:`prepare_instances`' output as float64 (the same tensors if it is), for the closed
+    forms and the certificate: two near-parallel rows divide by det ~ angle^2 and cancel
+    catastrophically in float32 (1e-2 errors at angle 1e-2). Eager, between the compiled graphs
+    (differentiable): torch 2.13's vector library has no float32 <-> float64 conversion for
+    AVX-512 or AVX2, so inductor's code converts 16 lanes at a time through a scalar loop. At
+    8,192 instances of 8 rows the compiled search took 0.53 ms reading float64 rows, 0.24 ms
+    reading float32 ones; the rows graph 0.64 ms with its float64 output, 0.54 ms without. ATen
+    converts ``[2, 8, 8192]`` in ~70 us."""
+    return [x.double() for x in prepared]
+
+
+def batch_pass(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, u_s: Tensor, A_s: Tensor,
+               b_s: Tensor, r_s: Tensor, unroll: bool = False) -> tuple[Tensor, ...]:
+    """The pass over the whole prepared batch, one graph under ``solve_safety_qp(compile=True)``:
+    ``u_s, A_s, b_s, r_s`` as :func:`prepare_instances` made them, screened and searched in
+    their dtype, and ``u_c, A_c, b_c, r_c`` the same in float64 (:func:`in_float64`) for the
+    closed form and the certificate. Returns :class:`QPSolution`'s fields flattened to
+    ``[N, d]`` and ``[N]`` (the action differentiable, in the search's dtype; relaxation 0) and
+    which instances need the repair (an empty set, or an active set that fails the float64
+    certificate, :func:`finish`). Flags are int32: inductor stores bool tensors element by
+    element (an [8, 8192] bool output took 0.9 ms, an int32 one 0.02 ms)."""
+    dtype = u_s.dtype
     with torch.no_grad():
         x = [t.detach() for t in (u_c, A_c, b_c, r_c)]
+        searched = [t.detach() for t in (u_s, A_s, b_s, r_s)]
         # minimal interference: a nominal action that satisfies everything is returned as is
-        # (a float32 nominal is judged at float32 precision)
-        todo = ~_is_feasible(*x, _tolerance(x[0], x[3], _TOL[dtype]))
-        sets, on_sphere, found = _search(*(t.to(dtype) for t in x), _TOL[dtype], unroll)
+        # (judged at the search's precision)
+        todo = ~_is_feasible(*searched, _tolerance(searched[0], searched[3], _TOL[dtype]))
+        sets, on_sphere, found = _search(*searched, _TOL[dtype], unroll)
         sets, on_sphere = torch.where(todo, sets, A_c.shape[1]), on_sphere & todo
         found = found | ~todo
     u = _closed_form(u_c, A_c, b_c, r_c, sets, on_sphere, unroll)
@@ -747,10 +760,11 @@ def solve_safety_qp(
             ``|u_i| <= a_max``.
         chunk_size: bounds the search's memory (instances times ``k^(d-1)``), not results.
         compile: run the pass over the batch as two ``torch.compile`` graphs, the preparation
-            and then the screening, search, closed form and float32 certificate (inductor fuses
-            their elementwise operations into a few loops, which also removes most
-            per-operation dispatch: faster at every batch size; one compile of ~20-60 s per row
-            count, dimension, dtype and bound; needs a C++ compiler on CPU). The repaired
+            and (after :func:`in_float64`) the screening, search, closed form and float32
+            certificate (inductor fuses their elementwise operations into a few loops, which
+            also removes most per-operation dispatch: faster at every batch size; one compile
+            of ~20-60 s per row count, dimension, dtype and bound; needs a C++ compiler on
+            CPU). The repaired
             instances run as a third graph, in padded buckets (:func:`finish`).
         relax_weight: ``[*B, k]`` positive weights of the least-violation fallback (default 1):
             an infeasible instance relaxes normalised row ``i`` by ``t w_i`` with the smallest
@@ -817,8 +831,9 @@ def solve_components(
     (the bound ``a_max``). Returns the solution's fields per instance: ``[N, d]`` and ``[N]``."""
     prepare, solve = ((compiled(prepare_instances), compiled(batch_pass)) if compile
                       else (prepare_instances, batch_pass))
-    prepared = prepare(u_hat, A, b, row_mask, radius, bound)
-    fields = solve(*prepared, u_hat.dtype, unroll=compile and unrolls(A.shape[1], len(A), bound))
+    searched = prepare(u_hat, A, b, row_mask, radius, bound)
+    prepared = in_float64(searched)
+    fields = solve(*prepared, *searched, unroll=compile and unrolls(A.shape[1], len(A), bound))
     return finish(fields, prepared, A.shape[1], relax_weight, chunk_size, compile)
 
 
