@@ -671,10 +671,10 @@ def test_compiled_solver_matches_eager(rows: int) -> None:
 
 
 def test_compiled_repair_matches_eager() -> None:
-    """Compiled, the infeasible instances are repaired in padded buckets of 16 (three here, the
+    """Compiled, the infeasible instances are repaired in padded buckets of 8 (five here, the
     last half padding): the same relaxations and flags as eager, and the same gradients. A
     padded duplicate that passed its gradient on would double its instance's."""
-    inst = [torch.as_tensor(x, dtype=F32) for x in make_instances("infeasible", "norm", 2, 40,
+    inst = [torch.as_tensor(x, dtype=F32) for x in make_instances("infeasible", "norm", 2, 36,
                                                                   seed=3)]
     (eager, compiled), grads = _eager_and_compiled(inst)
     assert eager.infeasible.all()

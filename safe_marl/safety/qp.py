@@ -592,8 +592,10 @@ def _bisected(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, 
     return t, sets, sphere
 
 
-#: instances per compiled repair call (:func:`finish`), padded: one graph for any count
-_REPAIR_BUCKET = 16
+#: instances per compiled repair call (:func:`finish`), padded: one graph for any count. 8, one
+#: float64 vector: shielded rollouts at 4,096 envs repair 1-6 agents a step, and a call took
+#: 0.16 ms on 8 (or 4) instances, 0.22 ms on 16 (repairs captured from a rollout, alone)
+_REPAIR_BUCKET = 8
 
 
 def _repair(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, chunk_size: int,
