@@ -22,8 +22,9 @@ found in two exact steps, neither iterative:
    form (the standard QP-layer derivative, cf. OptNet).
 
 float32 instances are searched in float32; near-parallel rows can then pick a wrong active set,
-so every float32 result is certified in float64 (primal feasibility and non-negative KKT
-multipliers) and the few that fail are searched again in float64.
+so every float32 result is certified (non-negative KKT multipliers in float64, the returned
+float32 action feasible to float32 precision) and the few that fail are searched again in
+float64.
 
 Infeasible instances (the rows and the bound have no common point) fall back to the *least
 maximal violation*: every normalised row (not the bound, norm or box: it stays hard) is relaxed
@@ -36,6 +37,7 @@ Such instances are flagged; the result is always finite.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -49,6 +51,10 @@ from safe_marl.components import dot
 
 #: feasibility tolerance on normalised rows, relative to ``1 + ||u_hat|| + a_max``
 _TOL = {torch.float64: 1e-9, torch.float32: 2e-5}
+#: the certificate's primal tolerance (relative like ``_TOL``), checked in the instances' dtype
+#: on the action as returned: float32 residuals of rows that can bind are exact to ~2e-7 (1 +
+#: ||u||), so a float32 instance's action is feasible to float32 precision, not float64's
+_PRIMAL_TOL = {torch.float64: 1e-9, torch.float32: 1e-6}
 #: Gram determinant below which a row subset counts as linearly dependent
 _MIN_DET = {torch.float64: 1e-12, torch.float32: 1e-7}
 #: most rows (with the box's) whose plane search ``compile=True`` unrolls. Measured at 65,536
@@ -145,13 +151,21 @@ def _tolerance(u_hat: Tensor, radius: Tensor, unit: float) -> Tensor:
     return unit * (1 + dot(u_hat, u_hat).sqrt() + finite_r)
 
 
-def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor) -> Tensor:
+def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
+                 unroll: bool = False) -> Tensor:
     """``u`` ``[d, N]`` satisfies every row of ``A`` ``[d, k, N]``, ``b`` ``[k, N]`` and the
-    norm bound, within ``tol``."""
+    norm bound, within ``tol``. ``unroll``: the rows' maximum as ``k`` elementwise maxima, which
+    ``torch.compile`` fuses into the loop around it (a reduction is a loop of its own, which
+    reads the rows from memory again)."""
     # reductions over rows in float (max violation): inductor compiles a bool ``all`` over the
     # rows into per-element mask conversions, ~10x slower than this (measured at 8 rows)
-    rows_ok = ((dot(A, u.unsqueeze(1)) - b).amax(0) <= tol if A.shape[1]
-               else torch.ones_like(tol, dtype=torch.bool))
+    if not A.shape[1]:
+        rows_ok = torch.ones_like(tol, dtype=torch.bool)
+    elif unroll:
+        rows_ok = functools.reduce(torch.maximum, (dot(A[:, i], u) - b[i]
+                                                   for i in range(A.shape[1]))) <= tol
+    else:
+        rows_ok = (dot(A, u.unsqueeze(1)) - b).amax(0) <= tol
     return rows_ok & (dot(u, u).sqrt() <= radius + tol)
 
 
@@ -339,10 +353,16 @@ def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol_unit: float
 def _slot_rows(A: Tensor, b: Tensor, sets: Tensor, unroll: bool = False
                ) -> tuple[Sequence[Sequence[Tensor]], Sequence[Tensor], Tensor]:
     """The active rows ``A_S[slot][component]`` (zero on padding), right sides ``b_S[slot]``,
-    each ``[N]``, and padding flags ``[slot, N]`` of ``sets`` ``[slot, N]`` (``k`` = padding)
-    from ``A`` ``[d, k, N]``, ``b`` ``[k, N]``. ``unroll``: pick them by ``k`` selects, which
-    ``torch.compile`` fuses and vectorises (a gather compiles to scalar indirect loads); eager,
-    one gather (a ``[slot, d, N]`` tensor, indexed the same way) is fewer dispatches."""
+    each ``[N]`` in float64 (the closed forms' dtype: two near-parallel rows divide by det ~
+    angle^2 and cancel catastrophically in float32, 1e-2 errors at angle 1e-2), and padding
+    flags ``[slot, N]`` of ``sets`` ``[slot, N]`` (``k`` = padding) from ``A`` ``[d, k, N]``,
+    ``b`` ``[k, N]``. Converted once picked: torch 2.13's vector library has no float32 <->
+    float64 conversion for AVX-512 or AVX2, so inductor's code converts 16 lanes at a time
+    through a scalar loop (at 8,192 instances of 8 rows, float64 copies of every row made
+    eagerly and a pass reading both took 0.86-1.45 ms, this pass 0.69-1.19). ``unroll``: pick
+    them by ``k`` selects, which ``torch.compile`` fuses and vectorises (a gather compiles to
+    scalar indirect loads); eager, one gather (a ``[slot, d, N]`` tensor, indexed the same way)
+    is fewer dispatches."""
     d, k, N = A.shape
     pad = sets == k
     slots = len(sets)
@@ -354,24 +374,30 @@ def _slot_rows(A: Tensor, b: Tensor, sets: Tensor, unroll: bool = False
                 hit = sets[s] == j
                 A_S[s] = [torch.where(hit, A[c, j], x) for c, x in enumerate(A_S[s])]
                 b_S[s] = torch.where(hit, b[j], b_S[s])
-        return A_S, b_S, pad
+        return [[a.double() for a in row] for row in A_S], [x.double() for x in b_S], pad
     idx = sets.clamp_max(k - 1)
     A_S = A.unsqueeze(0).expand(slots, d, k, N).gather(
         2, idx.view(slots, 1, 1, N).expand(slots, d, 1, N)).squeeze(2)
-    return (torch.where(pad.unsqueeze(1), 0, A_S), torch.where(pad, 0, b.gather(0, idx)), pad)
+    return (torch.where(pad.unsqueeze(1), 0, A_S).double(),
+            torch.where(pad, 0, b.gather(0, idx)).double(), pad)
 
 
 def _closed_form(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tensor,
                  on_sphere: Tensor, unroll: bool = False) -> Tensor:
-    """The solution ``[d, N]`` of each instance's active set (differentiable)."""
+    """The solution ``[d, N]`` of each instance's active set (differentiable), in float64."""
     A_S, b_S, pad = _slot_rows(A, b, sets, unroll)
-    return _active_set_solution(u_hat, A_S, b_S, pad, on_sphere, radius)
+    return _active_set_solution(u_hat.double(), A_S, b_S, pad, on_sphere, radius.double())
 
 
 def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tensor,
-               on_sphere: Tensor, unit: float, unroll: bool = False) -> Tensor:
-    """``u`` ``[d, N]`` is the projection: feasible, and ``u_hat - u`` is a non-negative
-    combination of the active rows and (if active) the sphere's normal ``u / ||u||``."""
+               on_sphere: Tensor, unroll: bool = False) -> Tensor:
+    """The float64 closed form ``u`` ``[d, N]`` of the instances ``u_hat``, ``A``, ``b``,
+    ``radius`` (any dtype) is their projection: ``u_hat - u`` is a non-negative combination of
+    the active rows and (if active) the sphere's normal ``u / ||u||`` (in float64), and ``u`` in
+    the instances' dtype, as it is returned, is feasible within :data:`_PRIMAL_TOL`."""
+    feasible = _is_feasible(u.to(A.dtype), A, b, radius,
+                            _tolerance(u_hat, radius, _PRIMAL_TOL[A.dtype]), unroll)
+    u_hat, radius = u_hat.double(), radius.double()
     A_S, _, pad = _slot_rows(A, b, sets, unroll)
     normal = u / dot(u, u).sqrt().clamp_min(1e-300)
     # the first free slot takes the normal; padding is a suffix, so it is the first slot or
@@ -383,8 +409,8 @@ def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, s
     adj, det = _gram_adjugate(_gram(A_S, pad))
     step = u_hat - u
     lam = [dot(adj_s, [dot(row, step) for row in A_S]) / det for adj_s in adj]
-    tol = _tolerance(u_hat, radius, unit)
-    ok = _is_feasible(u, A, b, radius, tol) & (det > _MIN_DET[A.dtype])
+    tol = _tolerance(u_hat, radius, _TOL[torch.float64])
+    ok = feasible & (det > _MIN_DET[torch.float64])
     for lam_s, pad_s in zip(lam, pad, strict=True):
         ok = ok & ((lam_s >= -tol) | pad_s)
     return ok
@@ -613,12 +639,12 @@ def _repair(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, ch
 
 def _gathered(prepared: Sequence[Tensor], relax_weight: Tensor | None, ids: Tensor, k_lin: int
               ) -> tuple[list[Tensor], Tensor]:
-    """The prepared instances ``ids`` ``[M]`` and each of their rows' relaxation weight
-    ``[k, M]``: ``relax_weight``'s ``[k_lin, N]`` (default 1) on the linear rows, 0 on the
-    box's."""
-    x = [p[..., ids] for p in prepared]
+    """The prepared instances ``ids`` ``[M]`` in float64, the repair's dtype, and each of their
+    rows' relaxation weight ``[k, M]``: ``relax_weight``'s ``[k_lin, N]`` (default 1) on the
+    linear rows, 0 on the box's."""
+    x = [p[..., ids].double() for p in prepared]
     weight = (x[2].new_ones(k_lin, len(ids)) if relax_weight is None
-              else relax_weight.detach()[:, ids].to(x[2].dtype))
+              else relax_weight.detach()[:, ids].double())
     return x, torch.cat([weight, weight.new_zeros(x[1].shape[1] - k_lin, len(ids))])
 
 
@@ -669,7 +695,7 @@ def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | No
     ``[d, N]``, ``[d, k', N]``, ``[k', N]``, ``[N]`` (differentiable). Its own graph under
     ``compile=True``: fused into the search, every read of a row from a transposed input would
     be a strided gather. A float32 instance is searched as it comes out (its unit rows rounded
-    to float32, ~6e-8 of each row) and solved in float64 from the same rows (:func:`in_float64`).
+    to float32, ~6e-8 of each row) and its active rows solved in float64 (:func:`_slot_rows`).
     """
     # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1
     square = dot(A, A)
@@ -688,36 +714,21 @@ def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | No
     return u_hat.contiguous(), A_c.contiguous(), b_c.contiguous(), r_c.contiguous()
 
 
-def in_float64(prepared: Sequence[Tensor]) -> list[Tensor]:
-    """:func:`prepare_instances`' output as float64 (the same tensors if it is), for the closed
-    forms and the certificate: two near-parallel rows divide by det ~ angle^2 and cancel
-    catastrophically in float32 (1e-2 errors at angle 1e-2). Eager, between the compiled graphs
-    (differentiable): torch 2.13's vector library has no float32 <-> float64 conversion for
-    AVX-512 or AVX2, so inductor's code converts 16 lanes at a time through a scalar loop. At
-    8,192 instances of 8 rows the compiled search took 0.53 ms reading float64 rows, 0.24 ms
-    reading float32 ones; the rows graph 0.64 ms with its float64 output, 0.54 ms without. ATen
-    converts ``[2, 8, 8192]`` in ~70 us."""
-    return [x.double() for x in prepared]
-
-
-def batch_pass(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, u_s: Tensor, A_s: Tensor,
-               b_s: Tensor, r_s: Tensor, unroll: bool = False) -> tuple[Tensor, ...]:
-    """The pass over the whole prepared batch, one graph under ``solve_safety_qp(compile=True)``:
-    ``u_s, A_s, b_s, r_s`` as :func:`prepare_instances` made them, screened and searched in
-    their dtype, and ``u_c, A_c, b_c, r_c`` the same in float64 (:func:`in_float64`) for the
-    closed form and the certificate. Returns :class:`QPSolution`'s fields flattened to
-    ``[N, d]`` and ``[N]`` (the action differentiable, in the search's dtype; relaxation 0) and
-    which instances need the repair (an empty set, or an active set that fails the float64
-    certificate, :func:`finish`). Flags are int32: inductor stores bool tensors element by
-    element (an [8, 8192] bool output took 0.9 ms, an int32 one 0.02 ms)."""
-    dtype = u_s.dtype
+def batch_pass(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, unroll: bool = False
+               ) -> tuple[Tensor, ...]:
+    """The pass over the whole prepared batch (:func:`prepare_instances`), screened and searched
+    in its dtype, one graph under ``solve_safety_qp(compile=True)``: :class:`QPSolution`'s fields
+    flattened to ``[N, d]`` and ``[N]`` (the action differentiable, in the batch's dtype;
+    relaxation 0) and which instances need the repair (an empty set, or a float32 active set
+    that fails the certificate, :func:`finish`). Flags are int32: inductor stores bool tensors
+    element by element (an [8, 8192] bool output took 0.9 ms, an int32 one 0.02 ms)."""
+    dtype = u_c.dtype
     with torch.no_grad():
         x = [t.detach() for t in (u_c, A_c, b_c, r_c)]
-        searched = [t.detach() for t in (u_s, A_s, b_s, r_s)]
         # minimal interference: a nominal action that satisfies everything is returned as is
         # (judged at the search's precision)
-        todo = ~_is_feasible(*searched, _tolerance(searched[0], searched[3], _TOL[dtype]))
-        sets, on_sphere, found = _search(*searched, _TOL[dtype], unroll)
+        todo = ~_is_feasible(*x, _tolerance(x[0], x[3], _TOL[dtype]), unroll)
+        sets, on_sphere, found = _search(*x, _TOL[dtype], unroll)
         sets, on_sphere = torch.where(todo, sets, A_c.shape[1]), on_sphere & todo
         found = found | ~todo
     u = _closed_form(u_c, A_c, b_c, r_c, sets, on_sphere, unroll)
@@ -726,9 +737,9 @@ def batch_pass(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, u_s: Tensor, 
             repair = ~found
         else:  # a float32 search can pick a wrong set among near-parallel rows
             repair = todo & ~(found & _kkt_holds(x[0], u.detach(), *x[1:], sets, on_sphere,
-                                                 _TOL[torch.float64], unroll))
+                                                 unroll))
     return (u.T.to(dtype), (~found).int(), (sets < A_c.shape[1]).sum(0), on_sphere.int(),
-            torch.zeros_like(u_c[0], dtype=dtype), repair.int())
+            torch.zeros_like(u_c[0]), repair.int())
 
 
 def _chunk_instances(chunk_size: int, k: int, d: int) -> int:
@@ -762,11 +773,10 @@ def solve_safety_qp(
             ``|u_i| <= a_max``.
         chunk_size: bounds the search's memory (instances times ``k^(d-1)``), not results.
         compile: run the pass over the batch as two ``torch.compile`` graphs, the preparation
-            and (after :func:`in_float64`) the screening, search, closed form and float32
-            certificate (inductor fuses their elementwise operations into a few loops, which
-            also removes most per-operation dispatch: faster at every batch size; one compile
-            of ~20-60 s per row count, dimension, dtype and bound; needs a C++ compiler on
-            CPU). The repaired
+            and then the screening, search, closed form and float32 certificate (inductor fuses
+            their elementwise operations into a few loops, which also removes most
+            per-operation dispatch: faster at every batch size; one compile of ~20-60 s per row
+            count, dimension, dtype and bound; needs a C++ compiler on CPU). The repaired
             instances run as a third graph, in padded buckets (:func:`finish`).
         relax_weight: ``[*B, k]`` positive weights of the least-violation fallback (default 1):
             an infeasible instance relaxes normalised row ``i`` by ``t w_i`` with the smallest
@@ -833,9 +843,8 @@ def solve_components(
     (the bound ``a_max``). Returns the solution's fields per instance: ``[N, d]`` and ``[N]``."""
     prepare, solve = ((compiled(prepare_instances), compiled(batch_pass)) if compile
                       else (prepare_instances, batch_pass))
-    searched = prepare(u_hat, A, b, row_mask, radius, bound)
-    prepared = in_float64(searched)
-    fields = solve(*prepared, *searched, unroll=compile and unrolls(A.shape[1], len(A), bound))
+    prepared = prepare(u_hat, A, b, row_mask, radius, bound)
+    fields = solve(*prepared, unroll=compile and unrolls(A.shape[1], len(A), bound))
     return finish(fields, prepared, A.shape[1], relax_weight, chunk_size, compile)
 
 

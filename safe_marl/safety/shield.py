@@ -22,7 +22,7 @@ from safe_marl.compiling import compiled
 from safe_marl.components import dot, norm, to_components
 from safe_marl.envs.physics import clip_to_norm
 from safe_marl.safety.constraints import BarrierConfig, component_rows
-from safe_marl.safety.qp import batch_pass, finish, in_float64, prepare_instances, unrolls
+from safe_marl.safety.qp import batch_pass, finish, prepare_instances, unrolls
 
 #: diagnostics written next to the action, in the action's group, each ``[*B, n, 1]``
 DIAGNOSTICS = {
@@ -113,13 +113,12 @@ class CBFSafetyFilter(nn.Module):
         instances, solve, outputs = ((compiled(_prepared_instances), compiled(batch_pass),
                                       compiled(_agent_outputs)) if self.compile
                                      else (_prepared_instances, batch_pass, _agent_outputs))
-        searched, weight, out_of_domain = instances(*flat, self, dtype)
-        prepared = in_float64(searched)
+        prepared, weight, out_of_domain = instances(*flat, self, dtype)
         unroll = self.compile and unrolls(weight.shape[0], d, self.bound)
-        fields = solve(*prepared, *searched, unroll)
+        fields = solve(*prepared, unroll)
         # repairs what the pass flagged
         sol = finish(fields, prepared, len(weight), weight, compile=self.compile)
-        return outputs(sol.action, searched[0], sol.infeasible, sol.active_rows, out_of_domain,
+        return outputs(sol.action, prepared[0], sol.infeasible, sol.active_rows, out_of_domain,
                        tuple(batch), action.dtype)
 
 
