@@ -714,3 +714,32 @@ def test_unrolled_plane_search_finds_the_same_active_sets(case: str, dtype: torc
     assert (batched[0] < A.shape[1]).any(0).float().mean() > 0.5  # rows were active
     for x, y in zip(batched, unrolled, strict=True):
         assert torch.equal(x, y)
+
+
+def test_certificate_multipliers_reject_inactive_rows_and_sphere() -> None:
+    """The float32 certificate reads the KKT multipliers off the closed form: it accepts a row
+    or the sphere active where it is (the nominal action violates it) and rejects either where
+    it is not, whose closed form then has a negative multiplier (a primal check alone would
+    pass the row's: its projection is feasible here)."""
+    g = torch.Generator().manual_seed(0)
+    N = 2_000
+    direction = torch.randn(2, N, generator=g, dtype=F64)
+    direction = direction / direction.norm(dim=0)
+    a = torch.randn(2, 1, N, generator=g, dtype=F64)
+    a = a / a.norm(dim=0)
+    margin = 0.05 + 0.4 * torch.rand(1, N, generator=g, dtype=F64)
+    radius = torch.ones(N, dtype=F64)
+    row, no_row = torch.zeros(2, N, dtype=torch.long), torch.ones(2, N, dtype=torch.long)
+    row[1] = 1  # slot 1 padding (k = 1)
+    no, yes = torch.zeros(N, dtype=torch.bool), torch.ones(N, dtype=torch.bool)
+
+    def certified(u_hat: torch.Tensor, b: torch.Tensor, sets: torch.Tensor,
+                  sphere: torch.Tensor) -> torch.Tensor:
+        return qp._closed_form(u_hat, a, b, radius, sets, sphere, certify=True)[1]
+
+    inside = 0.5 * direction  # |u_hat| = 0.5
+    a_dot = (a[:, 0] * inside).sum(0, keepdim=True)
+    assert certified(inside, a_dot - margin, row, no).all()  # violated: the row is active
+    assert not certified(inside, a_dot + margin, row, no).any()  # satisfied: it is not
+    assert not certified(inside, a_dot + margin, no_row, yes).any()  # inside: no sphere
+    assert certified(3 * direction, a_dot + 10, no_row, yes).all()  # outside: the sphere

@@ -51,10 +51,10 @@ from safe_marl.components import dot
 
 #: feasibility tolerance on normalised rows, relative to ``1 + ||u_hat|| + a_max``
 _TOL = {torch.float64: 1e-9, torch.float32: 2e-5}
-#: the certificate's primal tolerance (relative like ``_TOL``), checked in the instances' dtype
-#: on the action as returned: float32 residuals of rows that can bind are exact to ~2e-7 (1 +
+#: the float32 certificate's primal tolerance (relative like ``_TOL``), checked in float32 on
+#: the action as returned: float32 residuals of rows that can bind are exact to ~2e-7 (1 +
 #: ||u||), so a float32 instance's action is feasible to float32 precision, not float64's
-_PRIMAL_TOL = {torch.float64: 1e-9, torch.float32: 1e-6}
+_PRIMAL_TOL_F32 = 1e-6
 #: Gram determinant below which a row subset counts as linearly dependent
 _MIN_DET = {torch.float64: 1e-12, torch.float32: 1e-7}
 #: most rows (with the box's) whose plane search ``compile=True`` unrolls. Measured at 65,536
@@ -118,12 +118,18 @@ def _combine(A_S: Sequence[Sequence[Tensor]], weights: Sequence[Tensor]) -> list
 
 def _active_set_solution(
     u_hat: Tensor, A_S: Sequence[Sequence[Tensor]], b_S: Sequence[Tensor], pad: Sequence[Tensor],
-    on_sphere: Tensor, radius: Tensor
-) -> Tensor:
+    on_sphere: Tensor, radius: Tensor, certify: bool = False
+) -> Tensor | tuple[Tensor, Tensor]:
     """Closed-form solution of each active set (module docstring).
 
     ``u_hat`` ``[d, N]``; ``A_S[s][c]``, ``b_S[s]``, ``pad[s]`` ``[N]`` for ``d`` slots, padded
-    slots zero and flagged by ``pad``; ``on_sphere``, ``radius`` ``[N]``. Returns ``u`` ``[d, N]``.
+    slots zero and flagged by ``pad``; ``on_sphere``, ``radius`` ``[N]``. Returns ``u`` ``[d, N]``
+    and, with ``certify``, whether its KKT multipliers are non-negative ``[N]``: ``u_hat - u``
+    is a non-negative combination of the active rows and (if active) the sphere's normal, with
+    the rows independent of each other and of the normal. Off the sphere ``u_hat - u = A_S^T
+    lam``; on it ``u = c + s w`` (``c = A_S^T nu``) gives ``u_hat - u = A_S^T (lam - m nu) + m
+    u`` with ``m = (1 - s) / s``: the multipliers fall out of the closed form (a second Gram
+    system took ~0.2 ms of the pass at 8,192 instances).
     """
     eps = _MIN_DET[u_hat.dtype]
     adj, det = _gram_adjugate(_gram(A_S, pad))
@@ -140,8 +146,17 @@ def _active_set_solution(
     use = on_sphere & (rho2 > 0) & (w2 > eps**2)
     scale = (torch.where(use, rho2, torch.ones_like(rho2)).sqrt()
              / torch.where(use, w2, torch.ones_like(w2)).sqrt())
-    return torch.stack([torch.where(use, c_i + scale * w_i, q_i)
-                        for c_i, w_i, q_i in zip(c, w, q, strict=True)])
+    u = torch.stack([torch.where(use, c_i + scale * w_i, q_i)
+                     for c_i, w_i, q_i in zip(c, w, q, strict=True)])
+    if not certify:
+        return u
+    tol = _tolerance(u_hat, radius, _TOL[u_hat.dtype])
+    m = torch.where(use, (1 - scale) / scale, 0)
+    # the normal u / radius is independent of the rows: Gram determinant rho2 / radius^2
+    ok = (det > eps) & (~on_sphere | (use & (rho2 > eps * radius**2) & (m * radius >= -tol)))
+    for lam_s, nu_s, pad_s in zip(lam, nu, pad, strict=True):
+        ok = ok & ((lam_s - m * nu_s >= -tol) | pad_s)
+    return u, ok
 
 
 def _tolerance(u_hat: Tensor, radius: Tensor, unit: float) -> Tensor:
@@ -383,37 +398,13 @@ def _slot_rows(A: Tensor, b: Tensor, sets: Tensor, unroll: bool = False
 
 
 def _closed_form(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tensor,
-                 on_sphere: Tensor, unroll: bool = False) -> Tensor:
-    """The solution ``[d, N]`` of each instance's active set (differentiable), in float64."""
+                 on_sphere: Tensor, unroll: bool = False, certify: bool = False
+                 ) -> Tensor | tuple[Tensor, Tensor]:
+    """The solution ``[d, N]`` of each instance's active set (differentiable), in float64, and
+    with ``certify`` its multipliers' sign test (:func:`_active_set_solution`)."""
     A_S, b_S, pad = _slot_rows(A, b, sets, unroll)
-    return _active_set_solution(u_hat.double(), A_S, b_S, pad, on_sphere, radius.double())
-
-
-def _kkt_holds(u_hat: Tensor, u: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tensor,
-               on_sphere: Tensor, unroll: bool = False) -> Tensor:
-    """The float64 closed form ``u`` ``[d, N]`` of the instances ``u_hat``, ``A``, ``b``,
-    ``radius`` (any dtype) is their projection: ``u_hat - u`` is a non-negative combination of
-    the active rows and (if active) the sphere's normal ``u / ||u||`` (in float64), and ``u`` in
-    the instances' dtype, as it is returned, is feasible within :data:`_PRIMAL_TOL`."""
-    feasible = _is_feasible(u.to(A.dtype), A, b, radius,
-                            _tolerance(u_hat, radius, _PRIMAL_TOL[A.dtype]), unroll)
-    u_hat, radius = u_hat.double(), radius.double()
-    A_S, _, pad = _slot_rows(A, b, sets, unroll)
-    normal = u / dot(u, u).sqrt().clamp_min(1e-300)
-    # the first free slot takes the normal; padding is a suffix, so it is the first slot or
-    # follows a filled one
-    takes_normal = [on_sphere & pad[s] & (~pad[s - 1] if s else True) for s in range(len(pad))]
-    A_S = [[torch.where(flag, n_c, a_c) for n_c, a_c in zip(normal, row, strict=True)]
-           for flag, row in zip(takes_normal, A_S, strict=True)]
-    pad = [p & ~flag for p, flag in zip(pad, takes_normal, strict=True)]
-    adj, det = _gram_adjugate(_gram(A_S, pad))
-    step = u_hat - u
-    lam = [dot(adj_s, [dot(row, step) for row in A_S]) / det for adj_s in adj]
-    tol = _tolerance(u_hat, radius, _TOL[torch.float64])
-    ok = feasible & (det > _MIN_DET[torch.float64])
-    for lam_s, pad_s in zip(lam, pad, strict=True):
-        ok = ok & ((lam_s >= -tol) | pad_s)
-    return ok
+    return _active_set_solution(u_hat.double(), A_S, b_S, pad, on_sphere, radius.double(),
+                                certify)
 
 
 # The least-violation candidates are component-first like the rest (``[d, C, M]``, instances
@@ -731,13 +722,16 @@ def batch_pass(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, unroll: bool 
         sets, on_sphere, found = _search(*x, _TOL[dtype], unroll)
         sets, on_sphere = torch.where(todo, sets, A_c.shape[1]), on_sphere & todo
         found = found | ~todo
-    u = _closed_form(u_c, A_c, b_c, r_c, sets, on_sphere, unroll)
-    with torch.no_grad():
-        if dtype == torch.float64:
-            repair = ~found
-        else:  # a float32 search can pick a wrong set among near-parallel rows
-            repair = todo & ~(found & _kkt_holds(x[0], u.detach(), *x[1:], sets, on_sphere,
-                                                 unroll))
+    if dtype == torch.float64:
+        u = _closed_form(u_c, A_c, b_c, r_c, sets, on_sphere, unroll)
+        repair = ~found
+    else:  # a float32 search can pick a wrong set among near-parallel rows: certified
+        u, optimal = _closed_form(u_c, A_c, b_c, r_c, sets, on_sphere, unroll, certify=True)
+        with torch.no_grad():
+            # the action as returned, feasible to float32 precision (_PRIMAL_TOL_F32)
+            feasible = _is_feasible(u.detach().to(dtype), *x[1:],
+                                    _tolerance(x[0], x[3], _PRIMAL_TOL_F32), unroll)
+            repair = todo & ~(found & optimal & feasible)
     return (u.T.to(dtype), (~found).int(), (sets < A_c.shape[1]).sum(0), on_sphere.int(),
             torch.zeros_like(u_c[0]), repair.int())
 
