@@ -373,8 +373,8 @@ def _slot_rows(A: Tensor, b: Tensor, sets: Tensor, unroll: bool = False
     flags ``[slot, N]`` of ``sets`` ``[slot, N]`` (``k`` = padding) from ``A`` ``[d, k, N]``,
     ``b`` ``[k, N]``. Converted once picked: torch 2.13's vector library has no float32 <->
     float64 conversion for AVX-512 or AVX2, so inductor's code converts 16 lanes at a time
-    through a scalar loop (at 8,192 instances of 8 rows, float64 copies of every row made
-    eagerly and a pass reading both took 0.86-1.45 ms, this pass 0.69-1.19). ``unroll``: pick
+    through a scalar loop (at 8,192 instances of 8 rows the compiled float32 search took
+    0.53 ms converting float64 rows, 0.24 ms reading float32 ones). ``unroll``: pick
     them by ``k`` selects, which ``torch.compile`` fuses and vectorises (a gather compiles to
     scalar indirect loads); eager, one gather (a ``[slot, d, N]`` tensor, indexed the same way)
     is fewer dispatches."""
