@@ -8,9 +8,10 @@ noncooperative_barrier: true  # false: treat the env's non-cooperative agents as
 sensing_delay: 0          # steps by which agents perceive each other late
 barrier:
   d_s: ${env.d_s}
-  gamma: 1.0              # Gamma of dB/dt <= Gamma / B (eq. 7)
-  barrier: inverse        # the paper's B = 1/h; "linear" for dh/dt >= -gamma h
-  margin: ${sampled_data_margin:${env.a_max},${env.dt}}  # 2 a_max dt^2 (README, "Discrete time")
+  barrier: inverse        # the paper's B = 1/h; "linear" for dh/dt >= -gamma h; "discrete": docs/safety.md
+  gamma: 1.0              # discrete: decay in (0, 1]; inverse: Gamma of dB/dt <= Gamma / B (eq. 7)
+  dt: ${env.dt}
+  margin: ${sampled_data_margin:${.barrier},${env.a_max},${env.dt}}  # 0 for discrete, else 2 a_max dt^2
   braking_fraction: 0.5   # share of a_max each barrier may use for braking
   cooperation: split      # Wang-Ames-Egerstedt responsibility split; "observed" uses a_b
   sensing_radius: ${env.sensing_radius}

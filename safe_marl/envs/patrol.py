@@ -87,6 +87,8 @@ class PatrolEnv(EnvBase):
             observation=Unbounded((*B, n, obs_dim), **f),
             position=Unbounded((*B, n, d), **f),
             velocity=Unbounded((*B, n, d), **f),
+            # each agent's current target: Patrolman II's check-in point, Patrolman I's waypoint
+            target=Unbounded((*B, n, d), **f),
             applied_acceleration=Unbounded((*B, n, d), **f),
             min_gap=Unbounded((*B, n, 1), **f),
             violation_agent=Binary(shape=(*B, n, 1), **flag),
@@ -263,6 +265,7 @@ class PatrolEnv(EnvBase):
             observation=observation,
             position=self.position.clone(),
             velocity=self.velocity.clone(),
+            target=self.target.clone(),
             applied_acceleration=acceleration,
             min_gap=min_gap,
             violation_agent=hit_agent.unsqueeze(-1),

@@ -11,8 +11,10 @@ which is linear in the relative acceleration ``a_a - a_b`` (eqs. 16, 21):
     -dp.(a_a - a_b) <= alpha(h) n + ||dv||^2 - (dp.dv)^2 / n^2 + A_br dp.dv / sqrt(2 A_br (n - D))
 
 with ``alpha(h) = Gamma h^3`` (the paper's inverse barrier) or ``gamma h`` (linear class-K).
-Pure tensor functions on component-first vectors ``[d, ...]`` (:mod:`~safe_marl.safety.components`),
-batched over any trailing shape.
+These are continuous-time conditions. :func:`braking_bound` is the exact discrete-time condition
+for the zero-order-hold double integrator (``docs/safety.md``); :func:`discrete_pair_barrier`
+and :func:`discrete_wall_barrier` build its rows. Pure tensor functions on component-first
+vectors ``[d, ...]`` (:mod:`safe_marl.components`), batched over any trailing shape.
 """
 
 from __future__ import annotations
@@ -26,6 +28,15 @@ from safe_marl.components import dot, norm
 DOMAIN_EPS = 1e-6
 
 
+BARRIERS = ("discrete", "inverse", "linear")
+
+
+def _step(dt: float | None) -> float:
+    if dt is None or not 0 < dt < float("inf"):
+        raise ValueError(f"barrier='discrete' needs the env's step dt > 0, got {dt}")
+    return dt
+
+
 def class_k(h: Tensor, gamma: float, barrier: str) -> Tensor:
     """``alpha(h)``: ``gamma h^3`` for the inverse barrier ``B = 1/h`` (eq. 7), else ``gamma h``."""
     if barrier == "inverse":
@@ -35,10 +46,74 @@ def class_k(h: Tensor, gamma: float, barrier: str) -> Tensor:
     raise ValueError(f"barrier must be 'inverse' or 'linear', got {barrier!r}")
 
 
+def braking_bound(gap: Tensor, rate: Tensor, braking: Tensor | float, dt: float,
+                  decay: float = 1.0) -> Tensor:
+    """Least acceleration ``alpha*`` away from a plane that keeps the braking invariant (exact).
+
+    A point at distance ``gap`` from a plane, moving away at ``rate``, holds an acceleration
+    ``alpha`` (away from the plane) for ``dt``: ``gap+ = gap + rate dt + alpha dt^2 / 2``,
+    ``rate+ = rate + alpha dt`` (the zero-order hold, eqs. 12-13). The invariant is
+
+        phi(gap, rate) = gap - c - max(0, -rate)^2 / (2 beta) >= 0,   c = beta dt^2 / 2
+
+    (braking at ``beta`` from there stops before the plane; ``c`` covers the lowest point within
+    a step). ``phi(gap+, rate+)`` is strictly increasing in ``alpha``, so the discrete-time CBF
+    condition ``phi+ >= (1 - decay) max(phi, 0)`` holds exactly on ``alpha >= alpha*``, with
+    ``alpha*`` in closed form: with ``R = gap + rate dt / 2 - c'`` (``phi+`` when the step ends at
+    rest, ``c' = c + (1 - decay) max(phi, 0)``) the step ends approaching at
+    ``y = sqrt(beta^2 dt^2 / 4 + 2 beta R) - beta dt / 2`` if ``R >= 0``, so
+    ``alpha* = -(y + rate) / dt``; else it must end moving away, ``alpha* = 2 (c' - gap -
+    rate dt) / dt^2``. From ``phi >= 0``, ``alpha = beta`` satisfies it: ``alpha* <= beta``.
+    """
+    c = braking * dt**2 / 2
+    if decay < 1:
+        phi = gap - c - rate.clamp(max=0) ** 2 / (2 * braking)
+        c = c + (1 - decay) * phi.clamp_min(0)
+    rest = gap + rate * dt / 2 - c
+    y = ((braking * dt / 2) ** 2 + 2 * braking * rest.clamp_min(0)).sqrt() - braking * dt / 2
+    return torch.where(rest >= 0, -(y + rate) / dt, 2 * (c - gap - rate * dt) / dt**2)
+
+
+def discrete_pair_barrier(
+    dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, dt: float, decay: float = 1.0
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The exact discrete-time row of a pair (ours): :func:`braking_bound` along ``w = dp / n``.
+
+    ``w.dp - D`` lower-bounds ``n - D`` at every later time, so keeping the 1-D invariant along
+    ``w`` over the step keeps the pair apart. Returns ``(row, rhs, gap, in_domain)`` like
+    :func:`pair_barrier`: ``row = -w``, ``rhs = -alpha*`` on the relative acceleration, and
+    whether ``n - D > DOMAIN_EPS``.
+    """
+    n = norm(dp)
+    gap = n - distance
+    w = dp / n.clamp_min(1e-12)
+    bound = braking_bound(gap, dot(w, dv), braking, dt, decay)
+    return -w, -bound, gap, gap > DOMAIN_EPS
+
+
+def discrete_wall_barrier(
+    normal: Tensor, gap: Tensor, velocity: Tensor, braking: Tensor, d_s: float, dt: float,
+    decay: float = 1.0,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The exact discrete-time row of a flat wall with outward unit ``normal`` (ours):
+    ``normal . a <= -alpha*`` with :func:`braking_bound` of the gap beyond ``d_s``.
+
+    Returns ``(row, rhs, gap, in_domain)`` like :func:`wall_barrier`.
+    """
+    slack = gap - d_s
+    bound = braking_bound(slack, -dot(normal, velocity), braking, dt, decay)
+    return (torch.broadcast_to(normal, (len(normal), *bound.shape)), -bound, slack,
+            slack > DOMAIN_EPS)
+
+
 def pair_barrier(
-    dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, gamma: float, barrier: str
+    dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, gamma: float, barrier: str,
+    dt: float | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Pairwise barrier (eqs. 15-21) for relative state ``dp, dv`` ``[d, ...]``.
+
+    ``barrier="discrete"`` gives :func:`discrete_pair_barrier` instead (step ``dt``, decay
+    ``gamma``).
 
     Args:
         distance: ``D`` ``[...]``, required centre distance (radii + ``d_s`` + margin).
@@ -50,6 +125,8 @@ def pair_barrier(
         ``row = -dp``, the barrier value ``h``, and whether ``n - D > DOMAIN_EPS`` (outside the
         domain the square root is undefined; ``rhs`` and ``h`` are then finite placeholders).
     """
+    if barrier == "discrete":
+        return discrete_pair_barrier(dp, dv, distance, braking, _step(dt), gamma)
     n = norm(dp)
     slack = n - distance
     in_domain = slack > DOMAIN_EPS
@@ -65,7 +142,7 @@ def pair_barrier(
 
 def noncooperative_barrier(
     dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, other_a_max: float, gamma: float,
-    barrier: str,
+    barrier: str, dt: float | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Barrier against a moving entity that does not cooperate (ours, beyond the paper).
 
@@ -81,7 +158,8 @@ def noncooperative_barrier(
 
         -dp.a_a <= alpha(h) n + ||dv||^2 - (dp.dv)^2 / n^2 + A dp.dv / sqrt(2 A (n - D)) - A_b n
 
-    which is :func:`pair_barrier`'s row with braking ``A`` and ``A_b n`` taken off its right side.
+    which is :func:`pair_barrier`'s row with braking ``A`` and ``A_b n`` taken off its right side
+    (``barrier="discrete"``: its unit row with ``A_b`` taken off, the same worst case per step).
 
     Feasibility: with ``h >= 0`` the approach speed is at most ``sqrt(2 A (n - D))``, so the
     right side is at least ``-(A + A_b) n = -braking n`` and full braking ``a_a = a_max dp / n``
@@ -95,21 +173,25 @@ def noncooperative_barrier(
     if not bool((capacity > 0).all()):
         raise ValueError(f"noncooperative barrier needs braking capacity > the other's "
                          f"acceleration bound {other_a_max}; got braking {braking}")
-    row, rhs, h, in_domain = pair_barrier(dp, dv, distance, capacity, gamma, barrier)
-    return row, rhs - other_a_max * norm(dp), h, in_domain
+    row, rhs, h, in_domain = pair_barrier(dp, dv, distance, capacity, gamma, barrier, dt)
+    return row, rhs - other_a_max * norm(row), h, in_domain
 
 
 def wall_barrier(
     normal: Tensor, gap: Tensor, velocity: Tensor, a_max: Tensor, d_s: float, gamma: float,
-    barrier: str,
+    barrier: str, dt: float | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Barrier of a flat wall with outward unit ``normal`` ``[d, ...]`` and surface ``gap``.
+
+    ``barrier="discrete"`` gives :func:`discrete_wall_barrier` (step ``dt``, decay ``gamma``).
 
     ``h = -w.v + sqrt(2 a_max (g - d_s))`` gives ``w.a <= alpha(h) - a_max w.v / sqrt(...)``
     (the obstacle barrier of eq. 18 with a plane instead of a disc).
 
     Returns ``(row, rhs, h, in_domain)`` like :func:`pair_barrier`, with ``row = normal``.
     """
+    if barrier == "discrete":
+        return discrete_wall_barrier(normal, gap, velocity, a_max, d_s, _step(dt), gamma)
     slack = gap - d_s
     in_domain = slack > DOMAIN_EPS
     root = (2 * a_max * torch.where(in_domain, slack, torch.ones_like(slack))).sqrt()

@@ -22,7 +22,12 @@ from torch import Tensor
 
 from safe_marl.components import from_components, norm, to_components
 from safe_marl.envs.physics import off_diagonal
-from safe_marl.safety.barriers import noncooperative_barrier, pair_barrier, wall_barrier
+from safe_marl.safety.barriers import (
+    BARRIERS,
+    noncooperative_barrier,
+    pair_barrier,
+    wall_barrier,
+)
 
 
 @dataclass
@@ -31,11 +36,18 @@ class BarrierConfig:
 
     Attributes:
         d_s: safe surface distance.
-        gamma: ``Gamma`` of ``dB/dt <= Gamma / B`` (eq. 7), or the linear class-K gain.
-        barrier: ``"inverse"`` (the paper's ``B = 1/h``) or ``"linear"`` (``dh/dt >= -gamma h``).
+        gamma: for ``"discrete"`` the decay in ``(0, 1]`` of ``phi+ >= (1 - gamma) phi`` (1:
+            the least restrictive); ``Gamma`` of ``dB/dt <= Gamma / B`` (eq. 7) for
+            ``"inverse"``; the class-K gain for ``"linear"``.
+        barrier: ``"inverse"`` (the paper's ``B = 1/h``), ``"linear"`` (``dh/dt >= -gamma h``),
+            both continuous-time conditions, or ``"discrete"`` (ours: each row is the exact
+            zero-order-hold braking condition along its normal,
+            :func:`~safe_marl.safety.barriers.braking_bound`; ``docs/safety.md`` states what
+            it guarantees and what it does not).
+        dt: the env's step, which ``"discrete"`` is exact for.
         margin: extra distance added to every ``D`` and to ``d_s`` at walls: the sampled
-            (zero-order-hold) system can overshoot the continuous-time guarantee (README,
-            "Discrete time").
+            system can overshoot the continuous-time barriers (:func:`sampled_data_margin`);
+            ``"discrete"`` needs none.
         braking_fraction: share ``kappa`` of the acceleration bound each barrier may count on
             for braking (``A_br = kappa a_max``). With ``kappa < 1`` an agent keeps authority to
             satisfy several barriers that become critical together (an obstacle and a
@@ -62,7 +74,8 @@ class BarrierConfig:
     d_s: float = 0.075
     gamma: float = 1.0
     barrier: str = "inverse"
-    margin: float = 0.02  # sampled_data_margin(a_max=1, dt=0.1): PatrolEnv's defaults
+    dt: float = 0.1
+    margin: float = 0.02  # sampled_data_margin("inverse", a_max=1, dt=0.1): PatrolEnv's defaults
     braking_fraction: float = 0.5
     cooperation: str = "split"
     sensing_radius: float = float("inf")
@@ -77,10 +90,15 @@ class BarrierConfig:
             raise ValueError(f"d_s and margin must be >= 0, got {self.d_s}, {self.margin}")
         if not 0 < self.braking_fraction <= 1:
             raise ValueError(f"braking_fraction must be in (0, 1], got {self.braking_fraction}")
-        if not self.gamma > 0:
-            raise ValueError(f"gamma must be > 0, got {self.gamma}")
-        if self.barrier not in ("inverse", "linear"):
-            raise ValueError(f"barrier must be 'inverse' or 'linear', got {self.barrier!r}")
+        if not 0 < self.gamma < float("inf"):
+            raise ValueError(f"gamma must be finite and > 0, got {self.gamma}")
+        if self.barrier not in BARRIERS:
+            raise ValueError(f"barrier must be one of {BARRIERS}, got {self.barrier!r}")
+        if self.barrier == "discrete" and self.gamma > 1:
+            raise ValueError(f"gamma is the decay in (0, 1] for barrier='discrete', got "
+                             f"{self.gamma}")
+        if not 0 < self.dt < float("inf"):
+            raise ValueError(f"dt must be finite and > 0, got {self.dt}")
         if self.cooperation not in ("split", "observed"):
             raise ValueError(f"cooperation must be 'split' or 'observed', got {self.cooperation!r}")
         if not self.sensing_radius > 0:
@@ -94,7 +112,7 @@ class BarrierConfig:
             raise ValueError(f"k_nearest must be >= 1 or None, got {self.k_nearest}")
 
 
-def sampled_data_margin(a_max: float, dt: float) -> float:
+def sampled_data_margin(barrier: str, a_max: float, dt: float) -> float:
     """Distance margin for the zero-order-hold system: the one-step displacement bound.
 
     Within one step the applied acceleration is frozen while the continuous-time CBF controller
@@ -103,9 +121,10 @@ def sampled_data_margin(a_max: float, dt: float) -> float:
     after ``dt`` differ by at most ``(2 A_rel) dt^2 / 2 = 2 a_max dt^2`` (obstacles and walls:
     half of that). Enlarging every required distance by this much keeps the sampled system's
     one-step excursion outside the continuous-time safe set away from ``d_s``; the adversarial
-    measurement in ``python -m safe_marl.stress`` checks it (README, "Discrete time").
+    measurement in ``python -m safe_marl.stress`` checks it. The ``"discrete"`` barrier is exact
+    for the sampled system and gets 0.
     """
-    return 2 * a_max * dt**2
+    return 0.0 if barrier == "discrete" else 2 * a_max * dt**2
 
 
 def collision_rows(
@@ -221,7 +240,8 @@ def component_rows(
         dp = position.unsqueeze(1) - _neighbour_slots(p_nb)  # [d, n - 1, n, *B]
         dv = velocity.unsqueeze(1) - _neighbour_slots(v_nb)
         distance = full.new_tensor(2 * agent_radius + cfg.d_s + cfg.margin + cfg.neighbour_margin)
-        row, b, _, ok = pair_barrier(dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier)
+        row, b, _, ok = pair_barrier(dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier,
+                                     cfg.dt)
         if cfg.cooperation == "split":
             b = b * 0.5  # equal a_max: each agent enforces half (Wang, Ames, Egerstedt 2017)
         else:
@@ -232,7 +252,7 @@ def component_rows(
         if noncooperative is not None and bool(noncooperative.any()):
             _, b_nc, _, ok_nc = noncooperative_barrier(dp, dv, distance, braking,
                                                        cfg.noncooperative_a_max, cfg.gamma,
-                                                       cfg.barrier)
+                                                       cfg.barrier, cfg.dt)
             other_nc = _neighbour_slots(noncooperative.unsqueeze(0))[0]
             b, ok = torch.where(other_nc, b_nc, b), torch.where(other_nc, ok_nc, ok)
             weight = torch.where(other_nc, cfg.fallback_weight, weight)
@@ -246,7 +266,7 @@ def component_rows(
         radius = obstacle_radius.unsqueeze(1)
         dv = velocity.unsqueeze(1).expand_as(dp)
         row, b, _, ok = pair_barrier(dp, dv, agent_radius + radius + cfg.d_s + cfg.margin,
-                                     braking, cfg.gamma, cfg.barrier)
+                                     braking, cfg.gamma, cfg.barrier, cfg.dt)
         gap = norm(dp) - agent_radius - radius
         row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), gaps.append(gap)
@@ -267,7 +287,7 @@ def component_rows(
         normal = torch.cat([eye, -eye], 1).view(d, 2 * d, *[1] * (1 + len(batch)))
         gap = torch.cat([arena_half_size - position, arena_half_size + position]) - agent_radius
         row, b, _, ok = wall_barrier(normal, gap, velocity.unsqueeze(1), braking,
-                                     cfg.d_s + cfg.margin, cfg.gamma, cfg.barrier)
+                                     cfg.d_s + cfg.margin, cfg.gamma, cfg.barrier, cfg.dt)
         row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), weights.append(torch.full_like(b, cfg.fallback_weight))
         out = torch.maximum(out, group_out)

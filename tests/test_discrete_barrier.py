@@ -1,0 +1,96 @@
+"""The exact discrete-time braking barrier (``barrier="discrete"``) and the reference controller."""
+
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from safe_marl.builders import make_env
+from safe_marl.config import ShieldConfig
+from safe_marl.controllers import go_to_target, make_go_to_target_policy
+from safe_marl.envs import PatrolConfig
+from safe_marl.safety import BarrierConfig
+from safe_marl.safety.barriers import braking_bound
+from safe_marl.stress import task_cost
+
+DT, BETA = 0.1, 0.5
+
+
+def phi(gap, rate, beta=BETA, dt=DT):
+    return gap - beta * dt**2 / 2 - rate.clamp(max=0) ** 2 / (2 * beta)
+
+
+def zoh(gap, rate, alpha, t):
+    return gap + rate * t + alpha * t**2 / 2, rate + alpha * t
+
+
+@settings(max_examples=300, deadline=None)
+@given(gap=st.floats(0.0, 2.0), rate=st.floats(-3.0, 3.0), extra=st.floats(0.0, 2.0),
+       beta=st.floats(0.05, 2.0), dt=st.floats(0.01, 0.5))
+def test_braking_bound_is_exact_and_keeps_the_invariant(gap, rate, extra, beta, dt):
+    g, r = torch.tensor(gap, dtype=torch.float64), torch.tensor(rate, dtype=torch.float64)
+    bound = braking_bound(g, r, beta, dt)
+    # any alpha >= alpha* keeps phi >= 0 after the step and the gap >= 0 within it
+    alpha = bound + extra
+    g1, r1 = zoh(g, r, alpha, dt)
+    assert phi(g1, r1, beta, dt) >= -1e-9
+    if phi(g, r, beta, dt) >= 0:
+        assert bound <= beta + 1e-9  # braking at beta is always admissible from the invariant
+        t = torch.linspace(0, dt, 101, dtype=torch.float64)
+        assert zoh(g, r, alpha, t)[0].min() >= -1e-9
+    # and alpha* is the least such acceleration: just below it the invariant is lost
+    g0, r0 = zoh(g, r, bound - 1e-6, dt)
+    assert phi(g0, r0, beta, dt) < 1e-9
+
+
+def test_discrete_rows_hold_at_any_gain_where_the_inverse_barrier_overshoots():
+    """One agent at full thrust into the wall, shielded, no margin: the paper's inverse barrier
+    at a high gain lets the sampled system through d_s; the discrete rows do not, at any decay."""
+    def wall_violations(barrier: BarrierConfig) -> int:
+        env_cfg = PatrolConfig(n_agents=1, checkin_agents=[0], n_obstacles=0,
+                               obstacle_positions=[])
+        env = make_env(env_cfg, ShieldConfig(barrier=barrier), 64, 0)
+        td = env.reset()
+        hits = 0
+        for _ in range(60):
+            td["agents", "action"] = torch.tensor([1.0, 0.0]).expand(64, 1, 2).clone()
+            td = env.step(td)
+            hits += int(td["next", "agents", "violation_wall"].sum())
+            td = env.step_mdp(td)
+        return hits
+
+    assert wall_violations(BarrierConfig(barrier="inverse", gamma=1000.0, margin=0.0)) > 0
+    for decay in (1.0, 0.3, 0.01):
+        assert wall_violations(BarrierConfig(barrier="discrete", gamma=decay, margin=0.0)) == 0
+
+
+def test_discrete_barrier_validates_its_gain():
+    import pytest
+
+    with pytest.raises(ValueError, match="decay"):
+        BarrierConfig(barrier="discrete", gamma=2.0)
+    with pytest.raises(ValueError, match="gamma"):
+        BarrierConfig(gamma=float("inf"))
+
+
+def test_go_to_target_is_the_clipped_pd_law_and_reads_the_target():
+    p, v, target = torch.tensor([[0.0, 0.0]]), torch.tensor([[0.1, 0.0]]), torch.tensor(
+        [[0.05, 0.0]])
+    assert torch.allclose(go_to_target(p, v, target, 4.0, 3.0, 1.0), torch.tensor([[-0.1, 0.0]]))
+    far = go_to_target(p, v, torch.tensor([[3.0, 4.0]]), 4.0, 3.0, 1.0)
+    assert torch.allclose(far.norm(dim=-1), torch.tensor([1.0]))
+    env = make_env(PatrolConfig(), ShieldConfig(enabled=False), 8, 0)
+    td = make_go_to_target_policy(1.0)(env.reset())
+    agents = td["agents"]
+    checkin_points = torch.tensor(PatrolConfig().checkin_points)
+    assert torch.equal(agents["target"][:, 1], checkin_points[0].expand(8, 2))
+    expected = go_to_target(agents["position"], agents["velocity"], agents["target"], 4, 3, 1)
+    assert torch.equal(agents["action"], expected)
+
+
+def test_reference_controller_does_the_task_and_the_shield_cost_is_measured():
+    free = task_cost(PatrolConfig(), ShieldConfig(enabled=False), "reference", 40, num_envs=40)
+    assert free["checkins_per_episode"] > 3 and free["waypoints_per_episode"] > 3
+    assert free["intervention_rate"] == 0
+    shielded = task_cost(PatrolConfig(), ShieldConfig(), "reference", 40, num_envs=40)
+    assert shielded["violating_agent_steps"] == 0
+    assert 0 < shielded["intervention_rate"] <= 1 and shielded["mean_correction"] > 0
