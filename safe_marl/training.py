@@ -72,6 +72,19 @@ def evaluate(cfg: Config, policy: TensorDictModuleBase, episodes: int, seed: int
     return {k: float(v.float().mean()) for k, v in stats.items()}, td
 
 
+def load_checkpoint(path: Path) -> dict:
+    """The saved state at ``path``, or an error naming the file if it is not one."""
+    try:
+        state = torch.load(path, weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as error:  # torch raises EOFError, UnpicklingError, RuntimeError, ...
+        raise ValueError(f"{path} is not a valid safe_marl checkpoint ({error!r})") from error
+    if not isinstance(state, dict) or not {"config", "episodes", "loss"} <= state.keys():
+        raise ValueError(f"{path} is not a valid safe_marl checkpoint (missing its fields)")
+    return state
+
+
 def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     """Train for ``cfg.train.episodes`` episodes; write per-episode metrics, checkpoints and the
     final evaluation's trajectories into ``run_dir``. Returns summary numbers."""
@@ -85,7 +98,10 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     start_episode, collisions = 0, 0
     fingerprint = _fingerprint(cfg)
     if cfg.resume:
-        state = torch.load(Path(cfg.resume) / CHECKPOINT, weights_only=False)
+        state = load_checkpoint(Path(cfg.resume) / CHECKPOINT)
+        if state["episodes"] > cfg.train.episodes:
+            raise ValueError(f"resume={cfg.resume}: the run already has {state['episodes']} "
+                             f"episodes, more than train.episodes={cfg.train.episodes}")
         if state["config"] != fingerprint:
             changed = sorted(k for k in fingerprint if state["config"].get(k) != fingerprint[k])
             raise ValueError(f"resume={cfg.resume}: the run was made with other settings for "

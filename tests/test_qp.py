@@ -33,7 +33,7 @@ from typing import NamedTuple
 import numpy as np
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.optimize import nnls
@@ -287,6 +287,11 @@ def qp_instances(draw, max_rows: int = 6) -> tuple:
     return u, A, b, a_max, draw(st.sampled_from(["norm", "box"]))
 
 
+def _never_satisfiable(A: np.ndarray, b: np.ndarray) -> bool:
+    """A zero row with a negative right side: the solver flags the instance (action 0)."""
+    return bool(((np.abs(A).sum(-1) == 0) & (b < 0)).any())
+
+
 def _bound_rows(A: np.ndarray, b: np.ndarray, relaxation: float, a_max: float, bound: str):
     """The problem the solver solved as normalised rows (the relaxation added to the linear
     ones), with the box appended as rows for ``bound="box"``; the norm radius (``None`` for
@@ -309,6 +314,9 @@ def test_result_is_feasible(instance) -> None:
     sol = solve_safety_qp(*_torch(u, A, b), a_max=a_max, bound=bound)
     action = sol.action.numpy()
     assert np.isfinite(action).all()
+    if _never_satisfiable(A, b):
+        assert sol.infeasible and (action == 0).all()
+        return
     _, feasible = solve_reference(u[None], A[None], b[None], a_max=a_max, bound=bound,
                                   solver=REFERENCE_SOLVER[bound])
     scale = 1 + np.linalg.norm(u) + a_max
@@ -370,6 +378,13 @@ def test_kkt_conditions(instance) -> None:
     u_hat, A, b, a_max, bound = instance
     sol = solve_safety_qp(*_torch(u_hat, A, b), a_max=a_max, bound=bound)
     u = sol.action.numpy()
+    if _never_satisfiable(A, b):
+        assert sol.infeasible and (u == 0).all()
+        return
+    norms = np.linalg.norm(A, axis=-1)
+    # a row touching the ball leaves one point, where no multipliers exist (no constraint
+    # qualification): test_degenerate_rows checks that point
+    assume(bound == "box" or not (np.abs(b[norms > 0] / norms[norms > 0] + a_max) < 1e-6).any())
     rows, rhs, radius = _bound_rows(A, b, float(sol.relaxation), a_max, bound)
     scale = 1 + np.linalg.norm(u_hat) + a_max
     tol = 1e-8 * scale

@@ -20,6 +20,8 @@ from torchrl.modules import (
 )
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
+from safe_marl.checks import require_finite
+
 GROUP = "agents"
 
 
@@ -48,6 +50,7 @@ class MADDPGConfig:
     anneal_frames: int = 200_000
 
     def __post_init__(self) -> None:
+        require_finite(self)
         for name in ("lr", "gamma", "tau", "max_grad_norm", "sigma_init", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"algorithm.{name} must be > 0, got {getattr(self, name)}")

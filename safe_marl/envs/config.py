@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from safe_marl.checks import require_finite
+
 
 @dataclass
 class PatrolConfig:
@@ -77,6 +79,7 @@ class PatrolConfig:
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible setting."""
+        require_finite(self)
         positive = ("a_max", "dt", "d_c", "sensing_radius", "arena_half_size", "obstacle_radius",
                     "agent_radius")
         for name in positive:
@@ -104,6 +107,9 @@ class PatrolConfig:
         if any(not 0 <= i < self.n_agents for i in self.checkin_agents):
             raise ValueError(f"PatrolConfig.checkin_agents {list(self.checkin_agents)} must index "
                              f"agents 0..{self.n_agents - 1}")
+        if len(set(self.checkin_agents)) != len(self.checkin_agents):
+            raise ValueError(f"PatrolConfig.checkin_agents {list(self.checkin_agents)} has "
+                             "duplicates")
         if any(not 0 <= i < self.n_agents for i in self.noncooperative_agents):
             raise ValueError(f"PatrolConfig.noncooperative_agents "
                              f"{list(self.noncooperative_agents)} must index agents "
@@ -132,6 +138,7 @@ class PatrolConfig:
                     "random_obstacles=true")
             if any(len(p) != self.dim for p in self.obstacle_positions):
                 raise ValueError(f"PatrolConfig.obstacle_positions must be {self.dim}-d points")
+            self._validate_layout()
         free_area = (2 * self.spawn) ** self.dim
         disc = math.pi * (self.agent_radius + self.d_s + self.start_clearance) ** 2
         blocked = self.n_obstacles * math.pi * (self.obstacle_radius + self.d_s) ** 2
@@ -139,3 +146,19 @@ class PatrolConfig:
             raise ValueError(
                 "no room for a collision-free start: n_agents, n_obstacles, the radii and d_s "
                 f"cover {(self.n_agents * disc + blocked) / free_area:.0%} of the arena (max 50%)")
+
+    def _validate_layout(self) -> None:
+        """The fixed obstacles lie inside the arena, apart, and clear of every check-in point."""
+        r, inner = self.obstacle_radius, self.arena_half_size - self.obstacle_radius
+        centres = self.obstacle_positions
+        for i, c in enumerate(centres):
+            if any(abs(x) > inner for x in c):
+                raise ValueError(f"PatrolConfig.obstacle_positions[{i}] = {c} puts the obstacle "
+                                 f"outside the arena (centres must lie within +-{inner})")
+            for j in range(i):
+                if math.dist(c, centres[j]) < 2 * r:
+                    raise ValueError(f"PatrolConfig.obstacle_positions[{j}] and [{i}] overlap")
+            for k, p in enumerate(self.checkin_points):
+                if math.dist(c, p) <= r + self.agent_radius + self.d_s:
+                    raise ValueError(f"PatrolConfig.checkin_points[{k}] = {p} is within d_s of "
+                                     f"obstacle {i} at {c}: it could never be reached safely")

@@ -19,8 +19,11 @@ def clip_to_norm(action: Tensor, a_max: float) -> Tensor:
 
     Actions inside the ball are returned unchanged; longer ones keep their direction.
     """
-    norm = action.norm(dim=-1, keepdim=True)
-    return action / (norm / a_max).clamp_min(1.0)  # exactly ``action`` inside the ball
+    # the norm of the action divided by its largest entry: no overflow for huge actions
+    big = action.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(action.dtype).tiny)
+    norm = (action / big).norm(dim=-1, keepdim=True) * big
+    scaled = (action / big) * (a_max / (action / big).norm(dim=-1, keepdim=True))
+    return torch.where(norm > a_max, scaled, action)  # exactly ``action`` inside the ball
 
 
 def double_integrator_step(

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from safe_marl.components import from_components, norm, to_components
+from safe_marl.checks import require_finite
+from safe_marl.components import dot, from_components, norm, to_components
 from safe_marl.envs.physics import off_diagonal
 from safe_marl.safety.barriers import (
     BARRIERS,
@@ -86,6 +87,7 @@ class BarrierConfig:
     fallback_weight: float = 0.1
 
     def __post_init__(self) -> None:
+        require_finite(self, allow_inf=("sensing_radius",))
         if self.d_s < 0 or self.margin < 0:
             raise ValueError(f"d_s and margin must be >= 0, got {self.d_s}, {self.margin}")
         if not 0 < self.braking_fraction <= 1:
@@ -185,6 +187,19 @@ def _neighbour_slots(x: Tensor) -> Tensor:
     return off_diagonal(x.unsqueeze(1).expand(c, n, n, *batch), len(batch)).movedim(2, 1)
 
 
+def _separated(dp: Tensor) -> Tensor:
+    """Pair offsets ``[d, n - 1, n, *B]`` with coincident pairs given the direction ``+-e_0``
+    (agent ``i`` away from neighbour slot ``s``: ``+`` if ``s < i``, i.e. the lower index goes
+    first), so that both agents of the pair push apart instead of facing a ``0 a <= b`` row."""
+    _, k, n, *batch = dp.shape
+    slot = torch.arange(k, device=dp.device).view(k, 1)
+    agent = torch.arange(n, device=dp.device).view(1, n)
+    sign = torch.where(slot < agent, 1.0, -1.0).to(dp.dtype).view(k, n, *[1] * len(batch))
+    tie = torch.zeros_like(dp)
+    tie[0] = sign * 1e-12
+    return torch.where(dot(dp, dp) > 0, dp, tie)
+
+
 def _as_qp_rows(row: Tensor, b: Tensor, in_domain: Tensor, seen: Tensor | None, a_max: Tensor
                 ) -> tuple[Tensor, Tensor, Tensor]:
     """A group's rows ``[d, k, ...]``, ``[k, ...]`` as the QP reads them: outside the barrier's
@@ -237,7 +252,7 @@ def component_rows(
         p_nb = position if neighbour_position is None else neighbour_position
         v_nb = velocity if neighbour_velocity is None else neighbour_velocity
         p_nb = p_nb + cfg.neighbour_lag * v_nb  # constant-velocity prediction over the lag
-        dp = position.unsqueeze(1) - _neighbour_slots(p_nb)  # [d, n - 1, n, *B]
+        dp = _separated(position.unsqueeze(1) - _neighbour_slots(p_nb))  # [d, n - 1, n, *B]
         dv = velocity.unsqueeze(1) - _neighbour_slots(v_nb)
         distance = full.new_tensor(2 * agent_radius + cfg.d_s + cfg.margin + cfg.neighbour_margin)
         row, b, _, ok = pair_barrier(dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier,

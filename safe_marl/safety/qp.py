@@ -688,7 +688,11 @@ def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | No
     be a strided gather. A float32 instance is searched as it comes out (its unit rows rounded
     to float32, ~6e-8 of each row) and its active rows solved in float64 (:func:`_slot_rows`).
     """
-    # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1
+    # unit rows: scale-free tolerances; ignored rows become the always-true 0 u <= 1. Huge and
+    # tiny rows are first divided by their largest entry, so that they neither overflow nor vanish
+    big = torch.stack([a.abs() for a in A]).amax(0).detach()
+    big = torch.where((big > 0) & (big < math.inf) & ((big > 2.0**30) | (big < 2.0**-30)), big, 1)
+    A, b = A / big, b / big
     square = dot(A, A)
     keep = square > 0 if row_mask is None else row_mask & (square > 0)
     scale = torch.where(keep, square, 1).rsqrt()  # zero rows: no NaN gradient
@@ -703,6 +707,19 @@ def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | No
         b_c = torch.cat([b_c, r_c.expand(2 * d, N)])
         r_c = torch.full_like(r_c, math.inf)
     return u_hat.contiguous(), A_c.contiguous(), b_c.contiguous(), r_c.contiguous()
+
+
+def degenerate_instances(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor,
+                         row_mask: Tensor | None = None) -> Tensor:
+    """Instances ``[N]`` (component-first inputs as :func:`prepare_instances`) that have no
+    meaningful answer: a non-finite nominal action or bound, a row with a NaN or infinite
+    entry, a NaN or ``-inf`` right side, or a zero row with a negative right side (``0 u <= b <
+    0``: never satisfiable). :func:`finish` returns them flagged infeasible, with action 0."""
+    live = torch.ones_like(b, dtype=torch.bool) if row_mask is None else row_mask
+    bad_row = (~torch.isfinite(A)).any(0) | torch.isnan(b) | (b == -math.inf)
+    zero_row = (A == 0).all(0) & (b < 0)
+    return ((~torch.isfinite(u_hat)).any(0) | ~torch.isfinite(radius) | (radius <= 0)
+            | ((bad_row | zero_row) & live).any(0))
 
 
 def batch_pass(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, unroll: bool = False
@@ -839,7 +856,8 @@ def solve_components(
                       else (prepare_instances, batch_pass))
     prepared = prepare(u_hat, A, b, row_mask, radius, bound)
     fields = solve(*prepared, unroll=compile and unrolls(A.shape[1], len(A), bound))
-    return finish(fields, prepared, A.shape[1], relax_weight, chunk_size, compile)
+    return finish(fields, prepared, A.shape[1], relax_weight, chunk_size, compile,
+                  degenerate_instances(u_hat, A, b, radius, row_mask))
 
 
 def unrolls(rows: int, d: int, bound: str) -> bool:
@@ -850,14 +868,24 @@ def unrolls(rows: int, d: int, bound: str) -> bool:
 def finish(
     fields: Sequence[Tensor], prepared: Sequence[Tensor], k_lin: int,
     relax_weight: Tensor | None = None, chunk_size: int = 1 << 20, compile: bool = False,
+    degenerate: Tensor | None = None,
 ) -> QPSolution:
     """The :class:`QPSolution` of a pass (:func:`batch_pass`'s ``fields``) over ``prepared``
     instances (:func:`prepare_instances`) of ``k_lin`` linear rows (the box's follow), with the
     instances it flagged solved again (``relax_weight`` as in :func:`solve_components`,
     :func:`_repaired`): a few, a count new at every call, so eager, or ``compile``d for buckets
     of :data:`_REPAIR_BUCKET` (padded; eager, these ~300 small operations took ~2.9 ms for one
-    instance)."""
+    instance).
+
+    Every returned action is finite and within the bound (``||u|| <= a_max``, or the box): an
+    answer the search put outside it is scaled back (radially) and flagged infeasible if that
+    breaks a row; ``degenerate`` instances (:func:`degenerate_instances`) are flagged with
+    action 0."""
     *solution, repair = fields
+    # an answer outside the bound (rows tangent to the ball) goes to the repair too
+    repair = repair | _outside_bound(solution[0], prepared, k_lin).int()
+    if degenerate is not None:  # never repaired: their NaNs have no least violation
+        repair = torch.where(degenerate, 0, repair)
     fix = repair.nonzero().squeeze(-1)
     if len(fix):
         bucket = _REPAIR_BUCKET if compile else len(fix)
@@ -874,4 +902,54 @@ def finish(
                 solution = _bisected_into(solution, prepared, relax_weight, part[redo], t[redo],
                                           fine[redo], k_lin, chunk_size)
     action, infeasible, active_rows, norm_active, relaxation = solution
-    return QPSolution(action, infeasible.bool(), active_rows, norm_active.bool(), relaxation)
+    action, flagged = _bounded(action, prepared, k_lin, degenerate)
+    return QPSolution(action, infeasible.bool() | flagged, active_rows, norm_active.bool(),
+                      relaxation)
+
+
+def _outside_bound(action: Tensor, prepared: Sequence[Tensor], k_lin: int) -> Tensor:
+    """Instances ``[N]`` whose ``action`` ``[N, d]`` lies outside the ball (or box) beyond the
+    tolerance, or is not finite."""
+    u_c, A_c, b_c, r_c = prepared
+    tol = _tolerance(u_c.detach(), r_c, _PRIMAL_TOL_F32)
+    x = action.detach()
+    if A_c.shape[1] > k_lin:
+        out = (x.abs() - b_c[k_lin:k_lin + len(A_c)].T).amax(-1) > tol
+    else:
+        out = x.norm(dim=-1) > r_c + tol
+    return out | ~torch.isfinite(x).all(-1)
+
+
+def _bounded(action: Tensor, prepared: Sequence[Tensor], k_lin: int, degenerate: Tensor | None
+             ) -> tuple[Tensor, Tensor]:
+    """``action`` ``[N, d]`` brought within the bound (the ball radially, a box's rows by
+    clamping) and made finite, and which instances that changed beyond the tolerance."""
+    u_c, A_c, b_c, r_c = prepared
+    radius = r_c.unsqueeze(-1)
+    finite = torch.isfinite(action).all(-1, keepdim=True)
+    if degenerate is not None:
+        finite = finite & ~degenerate.unsqueeze(-1)
+    action = torch.where(finite, action, 0)
+    outside = _outside_bound(action, prepared, k_lin).unsqueeze(-1)  # else left untouched
+    if A_c.shape[1] > k_lin:  # box: the bound is the last 2 d rows, u_i <= b_i, -u_i <= b_i
+        box = b_c[k_lin:k_lin + len(A_c)].T
+        scaled = torch.maximum(torch.minimum(action, box), -box)
+    else:
+        scaled = action * radius / action.detach().norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    scaled = torch.where(outside, scaled, action)
+    tol = _tolerance(u_c.detach(), r_c, _PRIMAL_TOL_F32)
+    A_lin, b_lin = A_c[:, :k_lin], b_c[:k_lin]
+
+    def rows_hold(u: Tensor) -> Tensor:
+        return (dot(A_lin, u.detach().T.to(A_c.dtype).unsqueeze(1)) <= b_lin + tol).all(0)
+
+    moved = ((scaled - action).detach().norm(dim=-1) > tol) & ~rows_hold(scaled)
+    if k_lin and A_c.shape[1] == k_lin:
+        # a row that touches (or just misses) the ball admits only -a_max times its normal:
+        # the answer there, and the least violation of a row just past the ball
+        first = b_lin.argmin(0, keepdim=True)
+        normal = A_lin.gather(1, first.unsqueeze(0).expand(len(A_lin), 1, -1)).squeeze(1)
+        touching = -normal.T.to(action.dtype) * radius
+        scaled = torch.where(moved.unsqueeze(-1), touching, scaled)
+        moved = moved & ~rows_hold(scaled)
+    return scaled, ~finite.squeeze(-1) | moved

@@ -22,7 +22,13 @@ from safe_marl.compiling import compiled
 from safe_marl.components import dot, norm, to_components
 from safe_marl.envs.physics import clip_to_norm
 from safe_marl.safety.constraints import BarrierConfig, component_rows
-from safe_marl.safety.qp import batch_pass, finish, prepare_instances, unrolls
+from safe_marl.safety.qp import (
+    batch_pass,
+    degenerate_instances,
+    finish,
+    prepare_instances,
+    unrolls,
+)
 
 #: diagnostics written next to the action, in the action's group, each ``[*B, n, 1]``
 DIAGNOSTICS = {
@@ -101,7 +107,10 @@ class CBFSafetyFilter(nn.Module):
             raise ValueError(f"action, position and velocity must share shape [*B, n, d]; got "
                              f"{tuple(action.shape)}, {tuple(position.shape)}, "
                              f"{tuple(velocity.shape)}")
-        dtype = action.dtype if action.dtype in (torch.float32, torch.float64) else torch.float32
+        if action.dtype not in (torch.float32, torch.float64):
+            raise TypeError(f"CBFSafetyFilter needs float32 or float64 actions, got "
+                            f"{action.dtype}: cast the policy's output to the env's float dtype")
+        dtype = action.dtype
         *batch, n, d = position.shape
         envs = math.prod(batch)
         # the batch flattened to [envs, ...]; the oldest frame of a perceived-state history
@@ -113,11 +122,12 @@ class CBFSafetyFilter(nn.Module):
         instances, solve, outputs = ((compiled(_prepared_instances), compiled(batch_pass),
                                       compiled(_agent_outputs)) if self.compile
                                      else (_prepared_instances, batch_pass, _agent_outputs))
-        prepared, weight, out_of_domain = instances(*flat, self, dtype)
+        prepared, weight, out_of_domain, degenerate = instances(*flat, self, dtype)
         unroll = self.compile and unrolls(weight.shape[0], d, self.bound)
         fields = solve(*prepared, unroll)
         # repairs what the pass flagged
-        sol = finish(fields, prepared, len(weight), weight, compile=self.compile)
+        sol = finish(fields, prepared, len(weight), weight, compile=self.compile,
+                     degenerate=degenerate)
         return outputs(sol.action, prepared[0], sol.infeasible, sol.active_rows, out_of_domain,
                        tuple(batch), action.dtype)
 
@@ -148,15 +158,16 @@ def _prepared_instances(
     obstacle_radius: Tensor | None, neighbour_acceleration: Tensor | None,
     noncooperative: Tensor | None, neighbour_position: Tensor | None,
     neighbour_velocity: Tensor | None, shield: CBFSafetyFilter, dtype: torch.dtype,
-) -> tuple[tuple[Tensor, ...], Tensor, Tensor]:
+) -> tuple[tuple[Tensor, ...], Tensor, Tensor, Tensor]:
     """:func:`_qp_instances` as the solver's search reads them
-    (:func:`~safe_marl.safety.qp.prepare_instances`), their relaxation weights and
-    ``out_of_domain``: one graph under ``compile``."""
+    (:func:`~safe_marl.safety.qp.prepare_instances`), their relaxation weights,
+    ``out_of_domain`` and the degenerate instances: one graph under ``compile``."""
     u, A, b, weight, out_of_domain = _qp_instances(
         action, position, velocity, obstacle_position, obstacle_radius, neighbour_acceleration,
         noncooperative, neighbour_position, neighbour_velocity, shield, dtype)
     radius = u.new_full(u.shape[1:], shield.a_max)
-    return prepare_instances(u, A, b, None, radius, shield.bound), weight, out_of_domain
+    return (prepare_instances(u, A, b, None, radius, shield.bound), weight, out_of_domain,
+            degenerate_instances(u, A, b, radius))
 
 
 def _qp_instances(
@@ -187,6 +198,10 @@ def _qp_instances(
                else nominal.clamp(-shield.a_max, shield.a_max))
     return (to_components(nominal, 2).flatten(1), (shield.action_scale * A).flatten(2),
             b.flatten(1), weight.flatten(1), out_of_domain)
+
+
+def _as_tuple(key: NestedKey) -> tuple[str, ...]:
+    return tuple(key) if isinstance(key, tuple) else (key,)
 
 
 def _group(key: NestedKey) -> tuple[str, ...]:
@@ -275,7 +290,15 @@ class CBFShield(Transform):
     def recorded_keys(self) -> Sequence[NestedKey]:
         return [self.nominal_key, self.applied_key, *self.diagnostic_keys]
 
+    def _check_keys(self, present: set, where: str) -> None:
+        """Every key the shield was given must exist: a missing one would switch a barrier off."""
+        for name, key in {"action": self.action_key, **self.filter_in_keys}.items():
+            if _as_tuple(key) not in present:
+                raise KeyError(f"CBFShield's {name} key {key!r} is not in the {where}; it has "
+                               f"{sorted(map(str, present))}")
+
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._check_keys({_as_tuple(k) for k in tensordict.keys(True, True)}, "tensordict")
         tensordict.set(self.nominal_key, tensordict.get(self.action_key))
         with torch.no_grad():
             outputs = self.safety_filter(**{name: tensordict.get(key)
@@ -297,6 +320,9 @@ class CBFShield(Transform):
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        specs = [observation_spec, self.parent.full_action_spec, self.parent.full_state_spec]
+        self._check_keys({_as_tuple(k) for spec in specs for k in spec.keys(True, True)},
+                         "env's specs")
         for key, spec in self._recorded_specs().items():
             observation_spec[key] = spec
         return observation_spec
