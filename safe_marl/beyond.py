@@ -20,11 +20,16 @@ import torch
 from safe_marl.config import ShieldConfig
 from safe_marl.envs import PatrolConfig
 from safe_marl.safety import BarrierConfig
+from safe_marl.safety.constraints import sampled_data_margin
 from safe_marl.stress import measure
 
 #: open space: a wall 100 away from the 2 x 2 (3 x 3 for long delays) spawn area, no obstacles
 OPEN_SPACE = dict(n_obstacles=0, obstacle_positions=[], arena_half_size=100.0,
                   spawn_half_size=1.5)
+#: the paper's inverse barrier, which these studies measure (the sensing-radius and delay
+#: bounds below are derived for it)
+PAPER = dict(barrier="inverse", gamma=1.0,
+             margin=sampled_data_margin("inverse", PatrolConfig.a_max, PatrolConfig.dt))
 COUNTS = ("violating_agent_steps", "agent_noncooperative_steps", "agent_agent_steps",
           "agent_obstacle_steps", "agent_wall_steps", "infeasible_steps")
 
@@ -69,7 +74,8 @@ def adversary_rows(agent_steps: int, seed: int) -> list[dict]:
             for treatment in ("none", "cooperative", "noncooperative"):
                 shield = ShieldConfig(enabled=treatment != "none",
                                       noncooperative_barrier=treatment == "noncooperative",
-                                      barrier=BarrierConfig(noncooperative_a_max=assumed))
+                                      barrier=BarrierConfig(noncooperative_a_max=assumed,
+                                                            **PAPER))
                 r = measure(env, shield, policy, agent_steps, num_envs=128, seed=seed)
                 rows.append(dict(part="adversary", arena=arena, pursuer_a_max=a_b,
                                  assumed_a_max=assumed, within_condition=a_b < kappa_a_max,
@@ -82,10 +88,10 @@ def adversary_rows(agent_steps: int, seed: int) -> list[dict]:
 def radius_rows(agent_steps: int, seed: int) -> list[dict]:
     """Four agents in the patrol arena (random obstacles), speeds capped at 0.5."""
     env = PatrolConfig(n_agents=4, checkin_agents=[0], random_obstacles=True, v_max=0.5)
-    bound = minimal_radius(0.5, env, BarrierConfig())
+    bound = minimal_radius(0.5, env, BarrierConfig(**PAPER))
     rows = []
     for radius in (0.05, 0.1, 0.2, 0.3, 0.4, 0.7, math.inf):
-        shield = ShieldConfig(barrier=BarrierConfig(sensing_radius=radius))
+        shield = ShieldConfig(barrier=BarrierConfig(sensing_radius=radius, **PAPER))
         r = measure(env, shield, "nearest", agent_steps, num_envs=128, seed=seed)
         rows.append(dict(part="radius", radius=radius, derived_agents=bound["agents"],
                          derived_obstacles_walls=bound["obstacles_walls"], **r))
@@ -102,9 +108,10 @@ def delay_rows(agent_steps: int, seed: int) -> list[dict]:
         # starts clear of the enlarged required distance, the same for every treatment
         env = PatrolConfig(n_agents=4, checkin_agents=[0], start_clearance=0.05 + error,
                            **OPEN_SPACE)
-        treatments = {"raw": BarrierConfig(), "predicted": BarrierConfig(neighbour_lag=tau),
+        treatments = {"raw": BarrierConfig(**PAPER),
+                      "predicted": BarrierConfig(neighbour_lag=tau, **PAPER),
                       "predicted + margin": BarrierConfig(neighbour_lag=tau,
-                                                          neighbour_margin=error)}
+                                                          neighbour_margin=error, **PAPER)}
         for name, barrier in treatments.items():
             if delay == 0 and name != "raw":
                 continue

@@ -1,12 +1,15 @@
 """Adversarial safety check: violations of PatrolEnv with and without the CBF shield.
 
     python -m safe_marl.stress --agent-steps 1000000
+    python -m safe_marl.stress --grid             # every gain x agents x layout x policy
     python -m safe_marl.stress --liveness         # what the shield leaves of the task
 
-Nominal policies: ``nearest`` (every agent accelerates at ``a_max`` toward its nearest agent or
-obstacle) and ``random`` (uniform in the ball). Layouts are random per episode. Prints one row
-per (agents, policy, shield) with violating steps by kind, the minimal gap seen and the shield's
-fallback counts; ``--json`` writes the same table.
+Nominal policies (:data:`POLICIES`): ``nearest`` (every agent accelerates at ``a_max`` toward its
+nearest agent or obstacle), ``wall`` (at ``a_max`` toward its nearest wall), ``random`` (uniform
+in the ball), ``random3`` (uniform in the ball of radius ``3 a_max``: the shield and the env bound
+it) and ``reference`` (the go-to-target controller). Layouts are random per episode unless
+``--fixed-obstacles``. Prints one row per setting with violating agent-steps by kind (from raw
+positions), the minimal gap seen and the shield's fallback counts; ``--json`` writes the rows.
 """
 
 from __future__ import annotations
@@ -23,8 +26,9 @@ from safe_marl.config import ShieldConfig
 from safe_marl.controllers import go_to_target
 from safe_marl.envs import PatrolConfig
 from safe_marl.envs.patrol_task import random_acceleration
-from safe_marl.envs.physics import agent_agent_gaps, agent_obstacle_gaps, clip_to_norm, wall_gaps
+from safe_marl.envs.physics import agent_agent_gaps, agent_obstacle_gaps, wall_gaps
 from safe_marl.safety import BarrierConfig
+from safe_marl.safety.constraints import sampled_data_margin
 
 
 def nearest_entity_policy(td: TensorDictBase, a_max: float) -> torch.Tensor:
@@ -42,10 +46,40 @@ def nearest_entity_policy(td: TensorDictBase, a_max: float) -> torch.Tensor:
     return a_max * direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-9)
 
 
+def nearest_wall_policy(td: TensorDictBase, a_max: float, half_size: float) -> torch.Tensor:
+    """``a_max`` toward each agent's nearest wall of the square ``[-L, L]^d``."""
+    p = td["agents", "position"]
+    distance = torch.cat([half_size - p, half_size + p], -1)  # +x, +y, ..., -x, -y, ...
+    nearest = distance.argmin(-1)
+    d = p.shape[-1]
+    sign = torch.where(nearest < d, 1.0, -1.0).to(p.dtype)
+    return a_max * sign.unsqueeze(-1) * torch.nn.functional.one_hot(nearest % d, d).to(p.dtype)
+
+
 def random_policy(td: TensorDictBase, a_max: float, generator: torch.Generator) -> torch.Tensor:
     """Uniform in the ball ``||a|| <= a_max``."""
     p = td["agents", "position"]
     return random_acceleration(generator, p.shape, a_max, p.dtype, p.device)
+
+
+POLICIES = ("reference", "nearest", "wall", "random", "random3")
+
+
+def nominal_action(td: TensorDictBase, policy: str, env_cfg: PatrolConfig,
+                   generator: torch.Generator) -> torch.Tensor:
+    """The nominal action of one of :data:`POLICIES`."""
+    a_max = env_cfg.a_max
+    if policy == "reference":
+        agents = td["agents"]
+        return go_to_target(agents["position"], agents["velocity"], agents["target"], 4.0, 3.0,
+                            a_max)
+    if policy == "nearest":
+        return nearest_entity_policy(td, a_max)
+    if policy == "wall":
+        return nearest_wall_policy(td, a_max, env_cfg.arena_half_size)
+    if policy in ("random", "random3"):
+        return random_policy(td, a_max * (3 if policy == "random3" else 1), generator)
+    raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
 
 
 def measure(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, agent_steps: int,
@@ -56,7 +90,7 @@ def measure(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, agent_
     ``obstacle`` and ``wall``. Also the minimal gaps, the fastest cooperative agent and the
     shield's fallback counts."""
     env = make_env(env_cfg, shield_cfg, num_envs, seed)
-    a_max, r, d_s = env_cfg.a_max, env_cfg.agent_radius, env_cfg.d_s
+    r, d_s = env_cfg.agent_radius, env_cfg.d_s
     cooperative = torch.ones(env_cfg.n_agents, dtype=torch.bool)
     cooperative[list(env_cfg.noncooperative_agents)] = False
     generator = torch.Generator().manual_seed(seed)
@@ -67,9 +101,7 @@ def measure(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, agent_
     max_speed = 0.0
     td = env.reset()
     while steps < agent_steps:
-        action = (nearest_entity_policy(td, a_max) if policy == "nearest"
-                  else random_policy(td, a_max, generator))
-        td["agents", "action"] = clip_to_norm(action, a_max)
+        td["agents", "action"] = nominal_action(td, policy, env_cfg, generator)
         td = env.step(td)
         nxt = td["next", "agents"]
         p = nxt["position"][..., cooperative, :]
@@ -105,24 +137,15 @@ def measure(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, agent_
 def task_cost(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, episodes: int,
               num_envs: int = 200, seed: int = 0) -> dict:
     """What the shield leaves of the task: ``episodes`` episodes of the nominal ``policy``
-    (``reference``: :func:`~safe_marl.controllers.go_to_target` with kp 4, kd 3; ``nearest``;
-    ``random``) through the env, with the targets reached per episode by role (check-ins of
-    Patrolman II, waypoints of Patrolman I), the shield's intervention rate, mean correction,
-    infeasible and out-of-domain agent-steps, the minimal gap and the violating agent-steps."""
+    (one of :data:`POLICIES`) through the env, with the targets reached per episode by role
+    (check-ins of Patrolman II, waypoints of Patrolman I), the shield's intervention rate, mean
+    correction, infeasible and out-of-domain agent-steps, the minimal gap and the violating
+    agent-steps."""
     env = make_env(env_cfg, shield_cfg, num_envs, seed)
     generator = torch.Generator().manual_seed(seed)
-    a_max = env_cfg.a_max
 
     def nominal(td: TensorDictBase) -> TensorDictBase:
-        agents = td["agents"]
-        if policy == "reference":
-            action = go_to_target(agents["position"], agents["velocity"], agents["target"],
-                                  4.0, 3.0, a_max)
-        elif policy == "nearest":
-            action = nearest_entity_policy(td, a_max)
-        else:
-            action = random_policy(td, a_max, generator)
-        return td.set(("agents", "action"), action)
+        return td.set(("agents", "action"), nominal_action(td, policy, env_cfg, generator))
 
     checkin = torch.zeros(env_cfg.n_agents, dtype=torch.bool)
     checkin[list(env_cfg.checkin_agents)] = True
@@ -164,56 +187,81 @@ def liveness_configs(n_agents: int) -> PatrolConfig:
     return PatrolConfig(n_agents=n_agents, checkin_agents=[0], start_clearance=0.02)
 
 
-def stress_configs(n_agents: int, shield: bool, barrier: BarrierConfig
-                   ) -> tuple[PatrolConfig, ShieldConfig]:
-    """The stress test's env (random obstacles, the last agent checks in) and shield."""
-    return (PatrolConfig(n_agents=n_agents, checkin_agents=[n_agents - 1], random_obstacles=True),
+def stress_configs(n_agents: int, shield: bool, barrier: BarrierConfig,
+                   random_obstacles: bool = True) -> tuple[PatrolConfig, ShieldConfig]:
+    """The stress test's env (random or the paper's fixed obstacles, the last agent checks in)
+    and shield."""
+    return (PatrolConfig(n_agents=n_agents, checkin_agents=[n_agents - 1],
+                         random_obstacles=random_obstacles,
+                         start_clearance=0.05 if n_agents <= 6 else 0.02),
             ShieldConfig(enabled=shield, barrier=barrier))
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agent-steps", type=int, default=1_000_000)
+    parser.add_argument("--agents", type=int, nargs="+", default=[2, 6])
+    parser.add_argument("--policies", nargs="+", default=["nearest", "random"], choices=POLICIES)
+    parser.add_argument("--no-baseline", action="store_true", help="skip the unshielded runs")
+    parser.add_argument("--fixed-obstacles", action="store_true",
+                        help="the paper's obstacle layout instead of random ones")
+    parser.add_argument("--grid", action="store_true",
+                        help="shielded only: every --gammas x agents x layout x policy")
+    parser.add_argument("--gammas", type=float, nargs="+", default=[0.01, 0.03, 0.1, 0.3, 1.0])
+    parser.add_argument("--agent-steps-16", type=int, default=100_000,
+                        help="agent-steps per grid cell with 16 agents or more")
     parser.add_argument("--liveness", action="store_true",
                         help="measure what the shield leaves of the task instead (task_cost)")
     parser.add_argument("--episodes", type=int, default=200, help="episodes per liveness row")
-    parser.add_argument("--k-nearest", type=int, default=None)
-    parser.add_argument("--agents", type=int, nargs="+", default=[2, 6])
-    parser.add_argument("--policies", nargs="+", default=["nearest", "random"])
-    parser.add_argument("--no-baseline", action="store_true", help="skip the unshielded runs")
     parser.add_argument("--gamma", type=float, default=BarrierConfig.gamma)
-    parser.add_argument("--margin", type=float, default=BarrierConfig.margin)
+    parser.add_argument("--margin", type=float, default=None,
+                        help="default: sampled_data_margin of the barrier (0 for discrete)")
     parser.add_argument("--barrier", default=BarrierConfig.barrier)
     parser.add_argument("--braking-fraction", type=float, default=BarrierConfig.braking_fraction)
+    parser.add_argument("--k-nearest", type=int, default=None)
     parser.add_argument("--num-envs", type=int, default=512)
     parser.add_argument("--json", help="write the rows to this file")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    barrier = BarrierConfig(d_s=0.075, gamma=args.gamma, margin=args.margin, barrier=args.barrier,
-                            braking_fraction=args.braking_fraction, k_nearest=args.k_nearest)
+
+    def barrier(gamma: float) -> BarrierConfig:
+        env = PatrolConfig()
+        margin = (sampled_data_margin(args.barrier, env.a_max, env.dt) if args.margin is None
+                  else args.margin)
+        return BarrierConfig(d_s=env.d_s, gamma=gamma, margin=margin, barrier=args.barrier,
+                             braking_fraction=args.braking_fraction, k_nearest=args.k_nearest,
+                             dt=env.dt)
+
     if args.liveness:
-        return _print_liveness(args, barrier)
+        return _print_liveness(args, barrier(args.gamma))
+    if args.grid:
+        cells = [(gamma, n, fixed, policy, True) for gamma in args.gammas for n in args.agents
+                 for fixed in (True, False) for policy in args.policies]
+    else:
+        cells = [(args.gamma, n, args.fixed_obstacles, policy, shield) for n in args.agents
+                 for policy in args.policies
+                 for shield in ([False] if not args.no_baseline else []) + [True]]
+    print(f"barrier: {barrier(args.gamma)}")
+    print(f"{'gamma':>6} {'agents':>6} {'layout':>6} {'policy':>9} {'shield':>6} "
+          f"{'agent-steps':>11} {'violating':>9} {'a-a':>6} {'a-obs':>6} {'a-wall':>6} "
+          f"{'min gap':>8} {'infeas.':>7} {'o.o.d.':>6} {'interv.':>8} {'s':>6}")
     rows = []
-    header = (f"{'agents':>6} {'policy':>8} {'shield':>6} {'agent-steps':>11} {'violating':>9} "
-              f"{'a-a':>6} {'a-obs':>6} {'a-wall':>6} {'min gap':>8} {'infeas.':>7} "
-              f"{'o.o.d.':>6} {'interv.':>8} {'s':>6}")
-    print(f"barrier: {barrier}\n{header}")
-    for n in args.agents:
-        for policy in args.policies:
-            for shield in ([False] if not args.no_baseline else []) + [True]:
-                r = measure(*stress_configs(n, shield, barrier), policy, args.agent_steps,
-                            args.num_envs)
-                rows.append(r)
-                print(f"{n:>6} {policy:>8} {str(shield):>6} {r['agent_steps']:>11} "
-                      f"{r['violating_agent_steps']:>9} {r['agent_agent_steps']:>6} "
-                      f"{r['agent_obstacle_steps']:>6} {r['agent_wall_steps']:>6} "
-                      f"{r['min_gap']:>8.4f} {r['infeasible_steps']:>7} "
-                      f"{r['out_of_domain_steps']:>6} {r['intervened_steps']:>8} "
-                      f"{r['seconds']:>6.1f}", flush=True)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+    for gamma, n, fixed, policy, shield in cells:
+        steps = args.agent_steps if n < 16 else min(args.agent_steps, args.agent_steps_16)
+        r = measure(*stress_configs(n, shield, barrier(gamma), not fixed), policy, steps,
+                    args.num_envs)
+        r.update(gamma=gamma, layout="fixed" if fixed else "random")
+        rows.append(r)
+        print(f"{gamma:>6g} {n:>6} {r['layout']:>6} {policy:>9} {str(shield):>6} "
+              f"{r['agent_steps']:>11} {r['violating_agent_steps']:>9} "
+              f"{r['agent_agent_steps']:>6} {r['agent_obstacle_steps']:>6} "
+              f"{r['agent_wall_steps']:>6} {r['min_gap']:>8.4f} {r['infeasible_steps']:>7} "
+              f"{r['out_of_domain_steps']:>6} {r['intervened_steps']:>8} {r['seconds']:>6.1f}",
+              flush=True)
+        if args.json:  # after every cell: an interrupted grid keeps what it measured
+            with open(args.json, "w") as f:
+                json.dump(rows, f, indent=1)
     return rows
 
 

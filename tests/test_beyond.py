@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from safe_marl.beyond import OPEN_SPACE, markdown, minimal_radius, prediction_error
+from safe_marl.beyond import OPEN_SPACE, PAPER, markdown, minimal_radius, prediction_error
 from safe_marl.builders import make_env
 from safe_marl.config import ShieldConfig
 from safe_marl.envs import PatrolConfig, PatrolEnv, patrol_task
@@ -78,7 +78,7 @@ def test_bad_settings_fail_with_their_name(bad, match):
 def test_noncooperative_rows_use_the_robust_barrier_and_mask_the_pursuer():
     p = torch.tensor([[[0.0, 0.0], [0.8, 0.1], [-0.5, 0.4]]])
     v = torch.tensor([[[0.2, 0.0], [-0.3, 0.1], [0.4, -0.2]]])
-    cfg = BarrierConfig(noncooperative_a_max=0.3)
+    cfg = BarrierConfig(noncooperative_a_max=0.3, **PAPER)
     flag = torch.tensor([[False, False, True]])
     A, b, weight, _ = collision_rows(p, v, 0.05, 1.0, cfg, noncooperative=flag)
     A0, b0, _, _ = collision_rows(p, v, 0.05, 1.0, cfg)
@@ -116,9 +116,10 @@ def test_delay_is_measured_and_prediction_plus_margin_restores_safety():
     # 32 envs: 20,480 agent-steps span whole episodes (speeds, and delay errors, grow late)
     runs = {name: measure(env, ShieldConfig(barrier=barrier, sensing_delay=2), "nearest",
                           20_000, num_envs=32, seed=3)
-            for name, barrier in {"raw": BarrierConfig(),
+            for name, barrier in {"raw": BarrierConfig(**PAPER),
                                   "robust": BarrierConfig(neighbour_lag=0.2,
-                                                          neighbour_margin=error)}.items()}
+                                                          neighbour_margin=error,
+                                                          **PAPER)}.items()}
     assert runs["raw"]["agent_agent_steps"] > 10, runs["raw"]
     assert runs["robust"]["violating_agent_steps"] == 0, runs["robust"]
 
@@ -127,7 +128,8 @@ def test_noncooperative_barrier_stops_a_pursuer_the_cooperative_split_does_not()
     """CI-sized version of ``python -m safe_marl.beyond --parts adversary`` (open space)."""
     env = PatrolConfig(noncooperative_a_max=0.45, **PURSUIT, **OPEN_SPACE)
     runs = {nc: measure(env, ShieldConfig(noncooperative_barrier=nc,
-                                          barrier=BarrierConfig(noncooperative_a_max=0.45)),
+                                          barrier=BarrierConfig(noncooperative_a_max=0.45,
+                                                                **PAPER)),
                         "nearest", 20_000, num_envs=128, seed=3) for nc in (False, True)}
     assert runs[False]["agent_noncooperative_steps"] > 0, runs[False]
     assert runs[True]["violating_agent_steps"] == 0, runs[True]
@@ -144,7 +146,7 @@ def test_builders_wire_delay_and_noncooperative_keys():
 
 # ---------------------------------------------------------------- bounds and report
 def test_minimal_radius_and_prediction_error_formulas():
-    env, barrier = PatrolConfig(), BarrierConfig()
+    env, barrier = PatrolConfig(), BarrierConfig(**PAPER)
     r = minimal_radius(0.5, env, barrier)
     # agents: 0.075 + 0.02 + 1.0 * 0.1 + 1.0^2 / (2 * 1.0); obstacles: ... + 0.05 + 0.25 / 1.0
     assert r["agents"] == pytest.approx(0.695) and r["obstacles_walls"] == pytest.approx(0.395)

@@ -1,7 +1,7 @@
 """The exact discrete-time braking barrier (``barrier="discrete"``) and the reference controller."""
 
 import torch
-from hypothesis import given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from safe_marl.builders import make_env
@@ -94,3 +94,43 @@ def test_reference_controller_does_the_task_and_the_shield_cost_is_measured():
     shielded = task_cost(PatrolConfig(), ShieldConfig(), "reference", 40, num_envs=40)
     assert shielded["violating_agent_steps"] == 0
     assert 0 < shielded["intervention_rate"] <= 1 and shielded["mean_correction"] > 0
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(x=st.lists(st.floats(-1.0, 1.0), min_size=8, max_size=8),
+       nominal=st.lists(st.floats(-3.0, 3.0), min_size=4, max_size=4),
+       decay=st.sampled_from([1.0, 0.3, 0.01]))
+def test_shielded_pair_stays_apart_from_any_invariant_state(x, nominal, decay):
+    """Two agents anywhere in the shared invariant (each share covers its own stopping
+    excursion), any nominal actions: the shielded step is feasible and the exact next state
+    keeps the pair beyond d_s. (Along the new centre line the invariant can be lost by the
+    rotation of the normal; docs/safety.md gives how often.)"""
+    from safe_marl.safety import CBFSafetyFilter
+    from safe_marl.safety.barriers import discrete_shared_barrier
+
+    dt, r, d_s = 0.1, 0.05, 0.075
+    barrier = BarrierConfig(barrier="discrete", gamma=decay, margin=0.0, dt=dt)
+    p = torch.tensor(x[:4], dtype=torch.float64).view(1, 2, 2)
+    v = torch.tensor(x[4:], dtype=torch.float64).view(1, 2, 2)
+    D = 2 * r + d_s
+
+    def shares(p, v):
+        dp = (p[0, 0] - p[0, 1]).view(2, 1)
+        return [float(discrete_shared_barrier(dp * s, v[0, i].view(2, 1), v[0, 1 - i].view(2, 1),
+                                              torch.tensor(D), BETA, dt)[2])
+                for i, s in ((0, 1), (1, -1))]
+
+    def in_invariant(p, v):
+        dp = p[0, 0] - p[0, 1]
+        w = dp / dp.norm()
+        own = [(-(w * v[0, 0]).sum()).clamp_min(0), ((w * v[0, 1]).sum()).clamp_min(0)]
+        return all(share - BETA * dt**2 / 2 - u**2 / (2 * BETA) >= -1e-9
+                   for share, u in zip(shares(p, v), own, strict=True))
+
+    assume((p[0, 0] - p[0, 1]).norm() > D and in_invariant(p, v))
+    shield = CBFSafetyFilter(r, 1.0, barrier)
+    safe, _, _, infeasible, _, _ = shield(torch.tensor(nominal, dtype=torch.float64).view(1, 2, 2),
+                                          p, v)
+    assert not infeasible.any()
+    p1 = p + v * dt + safe * dt**2 / 2
+    assert (p1[0, 0] - p1[0, 1]).norm() - 2 * r > d_s

@@ -331,7 +331,8 @@ def test_violations_pure_function():
 
 
 def test_env_counts_violating_pairs_and_flags():
-    env = make_env(num_envs=3, n_agents=4, n_obstacles=1, obstacle_positions=[[0.65, 0.5]])
+    env = make_env(num_envs=3, n_agents=4, n_obstacles=1, obstacle_positions=[[0.65, 0.5]],
+                   checkin_points=[[-0.75, -0.75], [0.0, 0.05]])  # clear of the obstacle
     place(env, [
         # env 0: a triangle of agents 0.15 apart (gaps ~0.05) and agent 3 at gap 0.05 from both
         # the obstacle (centre 0.25 away) and the +x wall
@@ -574,7 +575,7 @@ def test_observation_shape(n, m, extra):
 
 def test_observation_is_local_and_masked():
     env = make_env(n_agents=3, n_obstacles=2, obstacle_positions=[[0.0, 0.42], [0.8, -0.6]],
-                   sensing_radius=0.3)
+                   sensing_radius=0.3, checkin_points=CHECKIN[[0, 2, 3, 4]].tolist())
     p = torch.tensor([[0.0, 0.0], [0.2, 0.0], [-0.6, 0.0]])
     v = torch.tensor([[0.1, 0.2], [-0.3, 0.0], [0.0, 0.4]])
     cp0 = CHECKIN[0].tolist()

@@ -144,13 +144,14 @@ def test_out_of_domain_commands_full_separation_without_nan():
 def test_split_and_observed_cooperation_agree_when_the_neighbour_brakes_its_share():
     p = torch.tensor([[[0.0, 0.0], [0.6, 0.1]]])
     v = torch.tensor([[[0.8, 0.0], [-0.8, 0.0]]])
-    split = collision_rows(p, v, 0.05, 1.0, BarrierConfig(cooperation="split"))
+    paper = dict(barrier="inverse", gamma=1.0, margin=0.02)
+    split = collision_rows(p, v, 0.05, 1.0, BarrierConfig(cooperation="split", **paper))
     b_half = split[1][0, 0, 0]
     dp = p[0, 0] - p[0, 1]
     # agent 1 applies exactly its half: -dp_10 . a_1 = dp . a_1 = b / 2
     a_1 = b_half * dp / dp.square().sum()
     acc = torch.stack([torch.zeros(2), a_1]).unsqueeze(0)
-    observed = collision_rows(p, v, 0.05, 1.0, BarrierConfig(cooperation="observed"),
+    observed = collision_rows(p, v, 0.05, 1.0, BarrierConfig(cooperation="observed", **paper),
                               neighbour_acceleration=acc)
     torch.testing.assert_close(observed[1][0, 0, 0], b_half, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(observed[0], split[0])

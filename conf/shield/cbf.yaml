@@ -8,8 +8,9 @@ noncooperative_barrier: true  # false: treat the env's non-cooperative agents as
 sensing_delay: 0          # steps by which agents perceive each other late
 barrier:
   d_s: ${env.d_s}
-  barrier: inverse        # the paper's B = 1/h; "linear" for dh/dt >= -gamma h; "discrete": docs/safety.md
-  gamma: 1.0              # discrete: decay in (0, 1]; inverse: Gamma of dB/dt <= Gamma / B (eq. 7)
+  barrier: discrete       # exact zero-order-hold rows (docs/safety.md); the paper's "inverse" B = 1/h, or "linear"
+  gamma: 0.3              # discrete: decay in (0, 1] near each edge; inverse: Gamma of dB/dt <= Gamma / B (eq. 7)
+  decay_distance: 0.05    # discrete: the stretch of each barrier's edge approached with the decay gamma
   dt: ${env.dt}
   margin: ${sampled_data_margin:${.barrier},${env.a_max},${env.dt}}  # 0 for discrete, else 2 a_max dt^2
   braking_fraction: 0.5   # share of a_max each barrier may use for braking

@@ -149,8 +149,11 @@ class VmasFilterParams:
     max_speed: float  #: speed bound used for ``margin`` (terminal speed or ``max_speed``)
 
     def make_filter(self, d_s: float = 0.01, **barrier_kwargs: Any) -> CBFSafetyFilter:
-        """The filter, with ``BarrierConfig(d_s=d_s, margin=self.margin, **barrier_kwargs)``."""
-        barrier = BarrierConfig(d_s=d_s, margin=self.margin, **barrier_kwargs)
+        """The filter, with ``BarrierConfig(d_s=d_s, margin=self.margin, **barrier_kwargs)``; the
+        paper's ``"inverse"`` barrier with ``Gamma = 1`` unless given: VMAS integrates with drag,
+        which the ``"discrete"`` barrier's exact zero-order hold does not model."""
+        barrier = BarrierConfig(d_s=d_s, margin=self.margin,
+                                **{"barrier": "inverse", "gamma": 1.0, **barrier_kwargs})
         return CBFSafetyFilter(self.agent_radius, self.a_max, barrier, arena_half_size=None,
                                action_scale=self.action_scale, drag=self.drag, bound=self.bound)
 

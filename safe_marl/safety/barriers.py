@@ -19,6 +19,8 @@ vectors ``[d, ...]`` (:mod:`safe_marl.components`), batched over any trailing sh
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -47,7 +49,7 @@ def class_k(h: Tensor, gamma: float, barrier: str) -> Tensor:
 
 
 def braking_bound(gap: Tensor, rate: Tensor, braking: Tensor | float, dt: float,
-                  decay: float = 1.0) -> Tensor:
+                  decay: float = 1.0, decay_distance: float = math.inf) -> Tensor:
     """Least acceleration ``alpha*`` away from a plane that keeps the braking invariant (exact).
 
     A point at distance ``gap`` from a plane, moving away at ``rate``, holds an acceleration
@@ -58,24 +60,29 @@ def braking_bound(gap: Tensor, rate: Tensor, braking: Tensor | float, dt: float,
 
     (braking at ``beta`` from there stops before the plane; ``c`` covers the lowest point within
     a step). ``phi(gap+, rate+)`` is strictly increasing in ``alpha``, so the discrete-time CBF
-    condition ``phi+ >= (1 - decay) max(phi, 0)`` holds exactly on ``alpha >= alpha*``, with
-    ``alpha*`` in closed form: with ``R = gap + rate dt / 2 - c'`` (``phi+`` when the step ends at
-    rest, ``c' = c + (1 - decay) max(phi, 0)``) the step ends approaching at
+    condition ``phi+ >= (1 - decay) clamp(phi, 0, decay_distance)`` holds exactly on
+    ``alpha >= alpha*``, with ``alpha*`` in closed form: with ``R = gap + rate dt / 2 - c'``
+    (``phi+`` when the step ends at rest, ``c' = c + (1 - decay) clamp(phi, 0, decay_distance)``)
+    the step ends approaching at
     ``y = sqrt(beta^2 dt^2 / 4 + 2 beta R) - beta dt / 2`` if ``R >= 0``, so
     ``alpha* = -(y + rate) / dt``; else it must end moving away, ``alpha* = 2 (c' - gap -
-    rate dt) / dt^2``. From ``phi >= 0``, ``alpha = beta`` satisfies it: ``alpha* <= beta``.
+    rate dt) / dt^2``. From ``phi >= 0``, ``alpha = beta`` satisfies it (it keeps ``phi``):
+    ``alpha* <= beta``. ``decay < 1`` makes the approach to the last ``decay_distance`` of
+    ``phi`` geometric, so that an agent reaches a barrier's edge slowly instead of braking at
+    ``beta`` there, which keeps authority for the other rows.
     """
     c = braking * dt**2 / 2
     if decay < 1:
         phi = gap - c - rate.clamp(max=0) ** 2 / (2 * braking)
-        c = c + (1 - decay) * phi.clamp_min(0)
+        c = c + (1 - decay) * phi.clamp(0, decay_distance)
     rest = gap + rate * dt / 2 - c
     y = ((braking * dt / 2) ** 2 + 2 * braking * rest.clamp_min(0)).sqrt() - braking * dt / 2
     return torch.where(rest >= 0, -(y + rate) / dt, 2 * (c - gap - rate * dt) / dt**2)
 
 
 def discrete_pair_barrier(
-    dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, dt: float, decay: float = 1.0
+    dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, dt: float, decay: float = 1.0,
+    decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The exact discrete-time row of a pair (ours): :func:`braking_bound` along ``w = dp / n``.
 
@@ -87,13 +94,37 @@ def discrete_pair_barrier(
     n = norm(dp)
     gap = n - distance
     w = dp / n.clamp_min(1e-12)
-    bound = braking_bound(gap, dot(w, dv), braking, dt, decay)
+    bound = braking_bound(gap, dot(w, dv), braking, dt, decay, decay_distance)
     return -w, -bound, gap, gap > DOMAIN_EPS
+
+
+def discrete_shared_barrier(
+    dp: Tensor, velocity: Tensor, other_velocity: Tensor, distance: Tensor, braking: Tensor,
+    dt: float, decay: float = 1.0, decay_distance: float = math.inf,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The exact discrete-time row of agent ``a`` against a cooperative neighbour ``b`` (ours).
+
+    Each agent of the pair owns a share of the gap ``s = n - D`` along ``w = dp / n`` that it
+    keeps with its own :func:`braking_bound` (braking ``beta`` of its own): its stopping
+    excursion toward the other, ``E = max(0, approach speed)^2 / (2 beta)``, plus half of what
+    is left, ``rho_a = (s + E_a - E_b) / 2`` (both agents compute the same split from the same
+    states; the shares sum to ``s``). An agent moving away counts nothing on it: the neighbour
+    may have to stop at any time (an obstacle behind it), so no share relies on it continuing.
+    Returns ``(row, rhs, share, in_domain)`` like :func:`pair_barrier`, on ``a``'s acceleration.
+    """
+    n = norm(dp)
+    w = dp / n.clamp_min(1e-12)
+    rate, other_rate = dot(w, velocity), -dot(w, other_velocity)  # away from each other
+    excursion = (rate.clamp(max=0) ** 2 - other_rate.clamp(max=0) ** 2) / (2 * braking)
+    gap = n - distance
+    share = (gap + excursion) / 2
+    bound = braking_bound(share, rate, braking, dt, decay, decay_distance)
+    return -w, -bound, share, gap > DOMAIN_EPS
 
 
 def discrete_wall_barrier(
     normal: Tensor, gap: Tensor, velocity: Tensor, braking: Tensor, d_s: float, dt: float,
-    decay: float = 1.0,
+    decay: float = 1.0, decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The exact discrete-time row of a flat wall with outward unit ``normal`` (ours):
     ``normal . a <= -alpha*`` with :func:`braking_bound` of the gap beyond ``d_s``.
@@ -101,19 +132,19 @@ def discrete_wall_barrier(
     Returns ``(row, rhs, gap, in_domain)`` like :func:`wall_barrier`.
     """
     slack = gap - d_s
-    bound = braking_bound(slack, -dot(normal, velocity), braking, dt, decay)
+    bound = braking_bound(slack, -dot(normal, velocity), braking, dt, decay, decay_distance)
     return (torch.broadcast_to(normal, (len(normal), *bound.shape)), -bound, slack,
             slack > DOMAIN_EPS)
 
 
 def pair_barrier(
     dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, gamma: float, barrier: str,
-    dt: float | None = None,
+    dt: float | None = None, decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Pairwise barrier (eqs. 15-21) for relative state ``dp, dv`` ``[d, ...]``.
 
     ``barrier="discrete"`` gives :func:`discrete_pair_barrier` instead (step ``dt``, decay
-    ``gamma``).
+    ``gamma`` within ``decay_distance``).
 
     Args:
         distance: ``D`` ``[...]``, required centre distance (radii + ``d_s`` + margin).
@@ -126,7 +157,7 @@ def pair_barrier(
         domain the square root is undefined; ``rhs`` and ``h`` are then finite placeholders).
     """
     if barrier == "discrete":
-        return discrete_pair_barrier(dp, dv, distance, braking, _step(dt), gamma)
+        return discrete_pair_barrier(dp, dv, distance, braking, _step(dt), gamma, decay_distance)
     n = norm(dp)
     slack = n - distance
     in_domain = slack > DOMAIN_EPS
@@ -142,7 +173,7 @@ def pair_barrier(
 
 def noncooperative_barrier(
     dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, other_a_max: float, gamma: float,
-    barrier: str, dt: float | None = None,
+    barrier: str, dt: float | None = None, decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Barrier against a moving entity that does not cooperate (ours, beyond the paper).
 
@@ -173,13 +204,14 @@ def noncooperative_barrier(
     if not bool((capacity > 0).all()):
         raise ValueError(f"noncooperative barrier needs braking capacity > the other's "
                          f"acceleration bound {other_a_max}; got braking {braking}")
-    row, rhs, h, in_domain = pair_barrier(dp, dv, distance, capacity, gamma, barrier, dt)
+    row, rhs, h, in_domain = pair_barrier(dp, dv, distance, capacity, gamma, barrier, dt,
+                                          decay_distance)
     return row, rhs - other_a_max * norm(row), h, in_domain
 
 
 def wall_barrier(
     normal: Tensor, gap: Tensor, velocity: Tensor, a_max: Tensor, d_s: float, gamma: float,
-    barrier: str, dt: float | None = None,
+    barrier: str, dt: float | None = None, decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Barrier of a flat wall with outward unit ``normal`` ``[d, ...]`` and surface ``gap``.
 
@@ -191,7 +223,8 @@ def wall_barrier(
     Returns ``(row, rhs, h, in_domain)`` like :func:`pair_barrier`, with ``row = normal``.
     """
     if barrier == "discrete":
-        return discrete_wall_barrier(normal, gap, velocity, a_max, d_s, _step(dt), gamma)
+        return discrete_wall_barrier(normal, gap, velocity, a_max, d_s, _step(dt), gamma,
+                                     decay_distance)
     slack = gap - d_s
     in_domain = slack > DOMAIN_EPS
     root = (2 * a_max * torch.where(in_domain, slack, torch.ones_like(slack))).sqrt()

@@ -25,6 +25,7 @@ from safe_marl.components import dot, from_components, norm, to_components
 from safe_marl.envs.physics import off_diagonal
 from safe_marl.safety.barriers import (
     BARRIERS,
+    discrete_shared_barrier,
     noncooperative_barrier,
     pair_barrier,
     wall_barrier,
@@ -37,15 +38,17 @@ class BarrierConfig:
 
     Attributes:
         d_s: safe surface distance.
-        gamma: for ``"discrete"`` the decay in ``(0, 1]`` of ``phi+ >= (1 - gamma) phi`` (1:
-            the least restrictive); ``Gamma`` of ``dB/dt <= Gamma / B`` (eq. 7) for
-            ``"inverse"``; the class-K gain for ``"linear"``.
-        barrier: ``"inverse"`` (the paper's ``B = 1/h``), ``"linear"`` (``dh/dt >= -gamma h``),
-            both continuous-time conditions, or ``"discrete"`` (ours: each row is the exact
-            zero-order-hold braking condition along its normal,
-            :func:`~safe_marl.safety.barriers.braking_bound`; ``docs/safety.md`` states what
-            it guarantees and what it does not).
+        gamma: for ``"discrete"`` the decay in ``(0, 1]`` of ``phi+ >= (1 - gamma) phi`` within
+            ``decay_distance`` of each barrier's edge (1: none); ``Gamma`` of ``dB/dt <=
+            Gamma / B`` (eq. 7) for ``"inverse"``; the class-K gain for ``"linear"``.
+        barrier: ``"discrete"`` (ours: each row is the exact zero-order-hold braking condition
+            along its normal, :func:`~safe_marl.safety.barriers.braking_bound`;
+            ``docs/safety.md`` states what it guarantees), or the paper's continuous-time
+            ``"inverse"`` (``B = 1/h``) or ``"linear"`` (``dh/dt >= -gamma h``).
         dt: the env's step, which ``"discrete"`` is exact for.
+        decay_distance: the last stretch of each ``"discrete"`` barrier's invariant that is
+            approached geometrically (``gamma``), so that agents do not arrive at an edge
+            braking at full ``braking_fraction``, which several rows could not all get.
         margin: extra distance added to every ``D`` and to ``d_s`` at walls: the sampled
             system can overshoot the continuous-time barriers (:func:`sampled_data_margin`);
             ``"discrete"`` needs none.
@@ -73,10 +76,11 @@ class BarrierConfig:
     """
 
     d_s: float = 0.075
-    gamma: float = 1.0
-    barrier: str = "inverse"
+    gamma: float = 0.3
+    barrier: str = "discrete"
     dt: float = 0.1
-    margin: float = 0.02  # sampled_data_margin("inverse", a_max=1, dt=0.1): PatrolEnv's defaults
+    decay_distance: float = 0.05
+    margin: float = 0.0
     braking_fraction: float = 0.5
     cooperation: str = "split"
     sensing_radius: float = float("inf")
@@ -87,7 +91,7 @@ class BarrierConfig:
     fallback_weight: float = 0.1
 
     def __post_init__(self) -> None:
-        require_finite(self, allow_inf=("sensing_radius",))
+        require_finite(self, allow_inf=("sensing_radius", "decay_distance"))
         if self.d_s < 0 or self.margin < 0:
             raise ValueError(f"d_s and margin must be >= 0, got {self.d_s}, {self.margin}")
         if not 0 < self.braking_fraction <= 1:
@@ -99,6 +103,8 @@ class BarrierConfig:
         if self.barrier == "discrete" and self.gamma > 1:
             raise ValueError(f"gamma is the decay in (0, 1] for barrier='discrete', got "
                              f"{self.gamma}")
+        if not self.decay_distance > 0:
+            raise ValueError(f"decay_distance must be > 0, got {self.decay_distance}")
         if not 0 < self.dt < float("inf"):
             raise ValueError(f"dt must be finite and > 0, got {self.dt}")
         if self.cooperation not in ("split", "observed"):
@@ -255,11 +261,16 @@ def component_rows(
         dp = _separated(position.unsqueeze(1) - _neighbour_slots(p_nb))  # [d, n - 1, n, *B]
         dv = velocity.unsqueeze(1) - _neighbour_slots(v_nb)
         distance = full.new_tensor(2 * agent_radius + cfg.d_s + cfg.margin + cfg.neighbour_margin)
-        row, b, _, ok = pair_barrier(dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier,
-                                     cfg.dt)
-        if cfg.cooperation == "split":
-            b = b * 0.5  # equal a_max: each agent enforces half (Wang, Ames, Egerstedt 2017)
+        if cfg.cooperation == "split" and cfg.barrier == "discrete":
+            row, b, _, ok = discrete_shared_barrier(dp, velocity.unsqueeze(1),
+                                                    _neighbour_slots(v_nb), distance, braking,
+                                                    cfg.dt, cfg.gamma, cfg.decay_distance)
         else:
+            row, b, _, ok = pair_barrier(dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier,
+                                         cfg.dt, cfg.decay_distance)
+        if cfg.cooperation == "split" and cfg.barrier != "discrete":
+            b = b * 0.5  # equal a_max: each agent enforces half (Wang, Ames, Egerstedt 2017)
+        elif cfg.cooperation == "observed":
             if neighbour_acceleration is None:
                 raise ValueError("cooperation='observed' needs neighbour_acceleration")
             b = b + (row * _neighbour_slots(neighbour_acceleration)).sum(0)
@@ -267,7 +278,7 @@ def component_rows(
         if noncooperative is not None and bool(noncooperative.any()):
             _, b_nc, _, ok_nc = noncooperative_barrier(dp, dv, distance, braking,
                                                        cfg.noncooperative_a_max, cfg.gamma,
-                                                       cfg.barrier, cfg.dt)
+                                                       cfg.barrier, cfg.dt, cfg.decay_distance)
             other_nc = _neighbour_slots(noncooperative.unsqueeze(0))[0]
             b, ok = torch.where(other_nc, b_nc, b), torch.where(other_nc, ok_nc, ok)
             weight = torch.where(other_nc, cfg.fallback_weight, weight)
@@ -281,7 +292,8 @@ def component_rows(
         radius = obstacle_radius.unsqueeze(1)
         dv = velocity.unsqueeze(1).expand_as(dp)
         row, b, _, ok = pair_barrier(dp, dv, agent_radius + radius + cfg.d_s + cfg.margin,
-                                     braking, cfg.gamma, cfg.barrier, cfg.dt)
+                                     braking, cfg.gamma, cfg.barrier, cfg.dt,
+                                     cfg.decay_distance)
         gap = norm(dp) - agent_radius - radius
         row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), gaps.append(gap)
@@ -302,7 +314,8 @@ def component_rows(
         normal = torch.cat([eye, -eye], 1).view(d, 2 * d, *[1] * (1 + len(batch)))
         gap = torch.cat([arena_half_size - position, arena_half_size + position]) - agent_radius
         row, b, _, ok = wall_barrier(normal, gap, velocity.unsqueeze(1), braking,
-                                     cfg.d_s + cfg.margin, cfg.gamma, cfg.barrier, cfg.dt)
+                                     cfg.d_s + cfg.margin, cfg.gamma, cfg.barrier, cfg.dt,
+                                     cfg.decay_distance)
         row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), weights.append(torch.full_like(b, cfg.fallback_weight))
         out = torch.maximum(out, group_out)
