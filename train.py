@@ -15,9 +15,9 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from safe_marl.config import Config, register_configs
+from safe_marl.config import Config, register_configs, to_config
 
 register_configs()
 log = logging.getLogger(__name__)
@@ -25,7 +25,7 @@ log = logging.getLogger(__name__)
 
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(dict_cfg: DictConfig) -> dict[str, float]:
-    cfg: Config = OmegaConf.to_object(dict_cfg)  # runs every dataclass's validation
+    cfg: Config = to_config(dict_cfg)  # unknown keys and every dataclass's validation
     torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.resume or HydraConfig.get().runtime.output_dir)
     if cfg.task == "train":

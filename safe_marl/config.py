@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from safe_marl.algorithms.maddpg import MADDPGConfig
 from safe_marl.envs.config import PatrolConfig
@@ -111,3 +112,26 @@ def register_configs() -> None:
     ConfigStore.instance().store(name="schema", node=Config)
     if not OmegaConf.has_resolver("sampled_data_margin"):
         OmegaConf.register_new_resolver("sampled_data_margin", sampled_data_margin)
+
+
+def to_config(dict_cfg: DictConfig) -> Config:
+    """The run's :class:`Config` from Hydra's composed config; every dataclass validates its
+    settings. Keys the schema does not know (Hydra's ``+key=value`` adds any) are an error
+    naming them: ``OmegaConf.to_object`` would drop them silently."""
+    unknown = _unknown_keys(dict_cfg, Config)
+    if unknown:
+        raise ValueError(f"unknown settings {unknown}: not in the schema (safe_marl/config.py)")
+    return OmegaConf.to_object(dict_cfg)
+
+
+def _unknown_keys(node: DictConfig, schema: type, prefix: str = "") -> list[str]:
+    fields = {f.name: f for f in dataclasses.fields(schema)}
+    unknown = []
+    for key in node.keys():
+        if key not in fields:
+            unknown.append(f"{prefix}{key}")
+            continue
+        child = OmegaConf.get_type(node, key)
+        if dataclasses.is_dataclass(child) and isinstance(node[key], DictConfig):
+            unknown += _unknown_keys(node[key], child, f"{prefix}{key}.")
+    return unknown

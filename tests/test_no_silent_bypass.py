@@ -123,3 +123,24 @@ def test_a_broken_checkpoint_names_its_file(tmp_path, content):
         path.write_bytes(content)
     with pytest.raises(ValueError, match="checkpoint.pt is not a valid safe_marl checkpoint"):
         load_checkpoint(path)
+
+
+@pytest.mark.parametrize("override,key", [("+train.foo=1", "train.foo"), ("+bar=1", "bar"),
+                                          ("+shield.barrier.gama=2", "shield.barrier.gama")])
+def test_keys_the_schema_does_not_know_are_refused(override, key):
+    from hydra import compose, initialize
+
+    from safe_marl.config import register_configs, to_config
+
+    register_configs()
+    with initialize(config_path="../conf", version_base=None):
+        assert to_config(compose("config", overrides=["+experiment=patrol_cbf"])).train
+        with pytest.raises(ValueError, match=key):
+            to_config(compose("config", overrides=["+experiment=patrol_cbf", override]))
+
+
+def test_a_nan_bound_is_flagged_not_the_nominal_action():
+    u = torch.tensor([[0.5, 0.5]])
+    sol = solve_safety_qp(u, torch.zeros(1, 0, 2), torch.zeros(1, 0),
+                          a_max=torch.tensor([math.nan]))
+    assert sol.infeasible.all() and (sol.action == 0).all()

@@ -2,6 +2,6 @@
 # MADDPG-CBF whose actor loss differentiates through the safety layer (beyond the paper).
 defaults:
   - override /env: patrol
-  - override /shield: cbf
+  - override /shield: cbf_paper   # the paper's barrier; shield=cbf for the exact discrete one
 shield:
   differentiable: true

@@ -4,7 +4,7 @@
 # (plus the walls), so its cost stays flat in the number of agents.
 defaults:
   - override /env: patrol
-  - override /shield: cbf
+  - override /shield: cbf_paper   # the paper's barrier; shield=cbf for the exact discrete one
 env:
   n_agents: 8
   checkin_agents: [0]
