@@ -144,3 +144,11 @@ def test_a_nan_bound_is_flagged_not_the_nominal_action():
     sol = solve_safety_qp(u, torch.zeros(1, 0, 2), torch.zeros(1, 0),
                           a_max=torch.tensor([math.nan]))
     assert sol.infeasible.all() and (sol.action == 0).all()
+
+
+def test_huge_float64_actions_keep_their_direction_in_the_env():
+    env = PatrolEnv(num_envs=2)
+    td = env.reset()
+    td["agents", "action"] = torch.full((2, 2, 2), 1e300, dtype=torch.float64)
+    applied = env.step(td)["next", "agents", "applied_acceleration"]
+    assert torch.allclose(applied, torch.full_like(applied, 0.5**0.5))

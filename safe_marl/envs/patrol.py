@@ -203,7 +203,10 @@ class PatrolEnv(EnvBase):
             raise ValueError(f"action {key} has shape {tuple(action.shape)}, expected {expected}")
         if not torch.isfinite(action).all():
             raise ValueError(f"action {key} contains NaN or inf")
-        return action.to(self.position.dtype)
+        if not action.is_floating_point():
+            raise TypeError(f"action {key} must be a float tensor, got {action.dtype}")
+        # onto the bound in the action's own precision: a huge float64 action is inf in float32
+        return physics.clip_to_norm(action, self.config.a_max).to(self.position.dtype)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
