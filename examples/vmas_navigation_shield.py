@@ -5,7 +5,7 @@ plain env (adapter only) and once behind :class:`~safe_marl.safety.CBFShield`, a
 agent-agent collision count (pair-steps: each unordered pair once per step, collision = surface
 gap <= 0.005, the scenario's own criterion), the env-steps with any collision, the smallest
 centre distance and the shield's intervention rate. The shield reads positions and velocities
-from tensordict entries written by :class:`~safe_marl.envs.vmas_adapter.VmasSafetyState`.
+from tensordict entries written by :class:`~safe_marl.vmas.VmasSafetyState`.
 
     python examples/vmas_navigation_shield.py --num-envs 32 --steps 100 --agents 4 \
         --policy adversarial
@@ -19,7 +19,7 @@ import time
 import torch
 from tensordict.nn import TensorDictModule
 
-from safe_marl.envs.vmas_adapter import (
+from safe_marl.vmas import (
     GROUP,
     colliding_pairs,
     make_shielded_vmas_env,

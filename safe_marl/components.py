@@ -1,4 +1,7 @@
-"""Component-first vector helpers shared by the env, the barrier rows and the QP.
+"""Tensor helpers shared by the env, the barrier rows and the QP (the safety package depends on
+nothing else of this project).
+
+Component-first vector helpers:
 
 Vectors are ``[d, ...]`` (the component dimension first, batch dimensions last): every operation
 is then elementwise on large contiguous blocks, which is several times faster on CPU than tiny
@@ -11,6 +14,7 @@ and loads them element by element (an ``[8, 8192]`` bool output took 0.9 ms, int
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor
 
 
@@ -51,3 +55,28 @@ def component_first(x: Tensor, trailing: int) -> Tensor:
 def pairs_first(x: Tensor) -> Tensor:
     """Pairwise ``x`` ``[*B, n, k]`` (agent ``i``, entity ``j``) as ``[n, k, *B]`` (a view)."""
     return x.movedim((-2, -1), (0, 1))
+
+
+def clip_to_norm(action: Tensor, a_max: float) -> Tensor:
+    """Scale every action radially onto the ball ``||a||_2 <= a_max`` (the paper's bound).
+
+    Actions inside the ball are returned unchanged; longer ones keep their direction.
+    """
+    # the norm of the action divided by its largest entry: no overflow for huge actions
+    big = action.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(action.dtype).tiny)
+    norm = (action / big).norm(dim=-1, keepdim=True) * big
+    scaled = (action / big) * (a_max / (action / big).norm(dim=-1, keepdim=True))
+    return torch.where(norm > a_max, scaled, action)  # exactly ``action`` inside the ball
+
+
+def off_diagonal(x: Tensor, features: int = 0) -> Tensor:
+    """Entries ``[..., i, j, *F]`` with ``j != i`` of ``x`` ``[..., n, n, *F]`` (``features``
+    trailing dimensions ``F``) as ``[..., n, n - 1, *F]``: slot ``s`` of row ``i`` holds ``j = s``
+    if ``s < i`` else ``s + 1`` (the other agents in index order). Views
+    and one copy, no index tensor: it fuses into elementwise code under ``torch.compile``."""
+    dim = x.dim() - features - 2
+    n = x.shape[dim]
+    # row-major, the diagonal sits at every (n + 1)-th entry: drop the first, cut rows of n + 1
+    flat = x.flatten(dim, dim + 1).narrow(dim, 1, n * n - 1)
+    rows = flat.unflatten(dim, (n - 1, n + 1)).narrow(dim + 1, 0, n)
+    return rows.flatten(dim, dim + 1).unflatten(dim, (n, n - 1))

@@ -6,7 +6,7 @@ from tensordict import NestedKey
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from safe_marl.envs.physics import clip_to_norm
+from safe_marl.components import clip_to_norm
 
 
 def go_to_target(position: Tensor, velocity: Tensor, target: Tensor, kp: float, kd: float,

@@ -2,6 +2,7 @@
 
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,3 +37,12 @@ def test_the_readme_links_exist():
     readme = (ROOT / "README.md").read_text()
     for link in re.findall(r"\]\(([^)#]+)\)", readme):
         assert (ROOT / link).exists(), link
+
+
+def test_the_safety_package_depends_on_no_env():
+    code = ("import sys, safe_marl.safety; "
+            "print(sorted(m for m in sys.modules if m.startswith(('safe_marl.envs', 'pettingzoo', "
+            "'gymnasium', 'matplotlib'))))")
+    loaded = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                            text=True, check=True).stdout.strip()
+    assert loaded == "[]", loaded

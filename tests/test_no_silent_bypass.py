@@ -7,9 +7,9 @@ import torch
 from torchrl.envs import TransformedEnv
 
 from safe_marl.builders import make_safety_filter
+from safe_marl.components import clip_to_norm
 from safe_marl.config import ShieldConfig
 from safe_marl.envs import PatrolConfig, PatrolEnv
-from safe_marl.envs.physics import clip_to_norm
 from safe_marl.safety import BarrierConfig, CBFSafetyFilter, CBFShield
 from safe_marl.safety.qp import solve_safety_qp
 from safe_marl.training import load_checkpoint

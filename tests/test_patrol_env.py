@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs, step_mdp
 
+from safe_marl.components import clip_to_norm, off_diagonal
 from safe_marl.envs import PatrolConfig, PatrolEnv, patrol_task, physics
 
 ATOL = 1e-5
@@ -132,7 +133,7 @@ def test_action_outside_ball_is_scaled_radially(a_max, action, applied):
 )
 def test_clip_to_norm_property(vector, a_max):
     a = torch.tensor(vector, dtype=torch.float64)
-    clipped = physics.clip_to_norm(a, a_max)
+    clipped = clip_to_norm(a, a_max)
     norm = a.norm().item()
     if norm <= a_max:
         assert torch.equal(clipped, a)
@@ -465,10 +466,10 @@ def test_off_diagonal_lists_the_other_agents_in_order():
     x = torch.arange(2 * 4 * 4 * 3.0).view(2, 4, 4, 3)
     slot = torch.arange(3)  # row i lists the agents other than i: s if s < i else s + 1
     others = slot + (slot >= torch.arange(4).unsqueeze(-1))
-    assert torch.equal(physics.off_diagonal(x, features=1), x[:, torch.arange(4)[:, None], others])
+    assert torch.equal(off_diagonal(x, features=1), x[:, torch.arange(4)[:, None], others])
     gaps = x[..., 0]
-    assert torch.equal(physics.off_diagonal(gaps), gaps.gather(-1, others.expand(2, 4, 3)))
-    assert physics.off_diagonal(torch.zeros(5, 1, 1)).shape == (5, 1, 0)
+    assert torch.equal(off_diagonal(gaps), gaps.gather(-1, others.expand(2, 4, 3)))
+    assert off_diagonal(torch.zeros(5, 1, 1)).shape == (5, 1, 0)
 
 
 # ---------------------------------------------------------------------------------- 8. bad input

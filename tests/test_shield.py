@@ -8,8 +8,8 @@ from torchrl.collectors import Collector
 from torchrl.envs import Compose, ParallelEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
+from safe_marl.components import clip_to_norm
 from safe_marl.envs import PatrolEnv
-from safe_marl.envs.physics import clip_to_norm
 from safe_marl.safety import BarrierConfig, CBFSafetyFilter, CBFShield, make_safety_module
 from safe_marl.safety.barriers import noncooperative_barrier, pair_barrier, wall_barrier
 from safe_marl.safety.constraints import collision_rows

@@ -10,7 +10,7 @@ pytest.importorskip("vmas", reason="VMAS is an optional dependency: pip install 
 from tensordict.nn import TensorDictModule  # noqa: E402
 from torchrl.envs.utils import check_env_specs  # noqa: E402
 
-from safe_marl.envs.vmas_adapter import (  # noqa: E402
+from safe_marl.vmas import (  # noqa: E402
     GROUP,
     VmasAgentConstants,
     colliding_pairs,

@@ -8,7 +8,14 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from safe_marl.compiling import compiled
-from safe_marl.components import component_first, from_components, norm, pairs_first, to_components
+from safe_marl.components import (
+    clip_to_norm,
+    component_first,
+    from_components,
+    norm,
+    pairs_first,
+    to_components,
+)
 from safe_marl.envs import patrol_task, physics
 from safe_marl.envs.config import PatrolConfig
 
@@ -206,7 +213,7 @@ class PatrolEnv(EnvBase):
         if not action.is_floating_point():
             raise TypeError(f"action {key} must be a float tensor, got {action.dtype}")
         # onto the bound in the action's own precision: a huge float64 action is inf in float32
-        return physics.clip_to_norm(action, self.config.a_max).to(self.position.dtype)
+        return clip_to_norm(action, self.config.a_max).to(self.position.dtype)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
@@ -314,14 +321,14 @@ def transition(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor
     ``scripted`` accelerations. Returns the new position and velocity, the applied acceleration,
     the gaps, each agent's distance to its target, its check-in, the task reward and the
     training reward."""
-    acceleration = physics.clip_to_norm(action, cfg.a_max)
+    acceleration = clip_to_norm(action, cfg.a_max)
     if scripted is not None:
         acceleration = torch.where(is_noncooperative.unsqueeze(-1), scripted, acceleration)
     distance_before = _distances(position, target)
     p, v = physics.double_integrator_step(position, velocity, acceleration, cfg.dt)
     p, v = physics.wall_contact(p, v, cfg.arena_half_size, cfg.agent_radius)
     if cfg.v_max is not None:
-        v = physics.clip_to_norm(v, cfg.v_max)
+        v = clip_to_norm(v, cfg.v_max)
     # the state leaves batch-innermost, as the env keeps it (see PatrolEnv)
     p, v = component_first(p, 2), component_first(v, 2)
     gaps = arena_gaps(cfg, p, obstacle_position, obstacle_radius)

@@ -11,8 +11,7 @@ import math
 import torch
 from torch import Tensor
 
-from safe_marl.components import from_components, norm, pairs_first, to_components
-from safe_marl.envs.physics import off_diagonal
+from safe_marl.components import from_components, norm, off_diagonal, pairs_first, to_components
 
 #: candidate points drawn per round of :func:`_place_discs`
 _DRAWS_AT_ONCE = 16

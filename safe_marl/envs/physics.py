@@ -14,18 +14,6 @@ from torch import Tensor
 from safe_marl.components import from_components, norm, pairs_first, to_components
 
 
-def clip_to_norm(action: Tensor, a_max: float) -> Tensor:
-    """Scale every action radially onto the ball ``||a||_2 <= a_max`` (the paper's bound).
-
-    Actions inside the ball are returned unchanged; longer ones keep their direction.
-    """
-    # the norm of the action divided by its largest entry: no overflow for huge actions
-    big = action.abs().amax(-1, keepdim=True).clamp_min(torch.finfo(action.dtype).tiny)
-    norm = (action / big).norm(dim=-1, keepdim=True) * big
-    scaled = (action / big) * (a_max / (action / big).norm(dim=-1, keepdim=True))
-    return torch.where(norm > a_max, scaled, action)  # exactly ``action`` inside the ball
-
-
 def double_integrator_step(
     position: Tensor, velocity: Tensor, acceleration: Tensor, dt: float
 ) -> tuple[Tensor, Tensor]:
@@ -48,19 +36,6 @@ def wall_contact(
     clamped = position.clamp(-limit, limit)
     outward = ((position > limit) & (velocity > 0)) | ((position < -limit) & (velocity < 0))
     return clamped, torch.where(outward, torch.zeros_like(velocity), velocity)
-
-
-def off_diagonal(x: Tensor, features: int = 0) -> Tensor:
-    """Entries ``[..., i, j, *F]`` with ``j != i`` of ``x`` ``[..., n, n, *F]`` (``features``
-    trailing dimensions ``F``) as ``[..., n, n - 1, *F]``: slot ``s`` of row ``i`` holds ``j = s``
-    if ``s < i`` else ``s + 1`` (the other agents in index order). Views
-    and one copy, no index tensor: it fuses into elementwise code under ``torch.compile``."""
-    dim = x.dim() - features - 2
-    n = x.shape[dim]
-    # row-major, the diagonal sits at every (n + 1)-th entry: drop the first, cut rows of n + 1
-    flat = x.flatten(dim, dim + 1).narrow(dim, 1, n * n - 1)
-    rows = flat.unflatten(dim, (n - 1, n + 1)).narrow(dim + 1, 0, n)
-    return rows.flatten(dim, dim + 1).unflatten(dim, (n, n - 1))
 
 
 def agent_agent_gaps(position: Tensor, radius: float) -> Tensor:

@@ -21,8 +21,7 @@ import torch
 from torch import Tensor
 
 from safe_marl.checks import require_finite
-from safe_marl.components import dot, from_components, norm, to_components
-from safe_marl.envs.physics import off_diagonal
+from safe_marl.components import dot, from_components, norm, off_diagonal, to_components
 from safe_marl.safety.barriers import (
     BARRIERS,
     discrete_shared_barrier,
@@ -188,7 +187,7 @@ def collision_rows(
 
 def _neighbour_slots(x: Tensor) -> Tensor:
     """``x`` ``[c, n, *B]`` of every agent's neighbours: ``[c, n - 1, n, *B]``, slot ``s`` of agent
-    ``i`` holding agent ``s`` if ``s < i`` else ``s + 1`` (``physics.off_diagonal``'s order)."""
+    ``i`` holding agent ``s`` if ``s < i`` else ``s + 1`` (``components.off_diagonal``'s order)."""
     c, n, *batch = x.shape
     return off_diagonal(x.unsqueeze(1).expand(c, n, n, *batch), len(batch)).movedim(2, 1)
 

@@ -19,8 +19,7 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import CatFrames, Compose, Transform, UnsqueezeTransform
 
 from safe_marl.compiling import compiled
-from safe_marl.components import dot, norm, to_components
-from safe_marl.envs.physics import clip_to_norm
+from safe_marl.components import clip_to_norm, dot, norm, to_components
 from safe_marl.safety.constraints import BarrierConfig, component_rows
 from safe_marl.safety.qp import (
     batch_pass,
