@@ -53,8 +53,9 @@ def main() -> None:
 
     for shield in (False, True):
         torch.manual_seed(args.seed)
-        env = make_shielded_vmas_env(args.num_envs, n_agents=args.agents, shield=shield,
-                                     seed=args.seed)
+        env = make_shielded_vmas_env(
+            args.num_envs, n_agents=args.agents, shield=shield, seed=args.seed
+        )
         params = env.vmas_filter_params
         policy = make_policy(args.policy, params.a_max)
         start = time.perf_counter()
@@ -63,15 +64,19 @@ def main() -> None:
         elapsed = time.perf_counter() - start
         position = rollout["next", GROUP, "position"]
         pairs = colliding_pairs(position, params.agent_radius)
-        line = (f"{'shield' if shield else 'no shield':>9}: collision pair-steps "
-                f"{int(pairs.sum()):6d}, env-steps with a collision {int((pairs > 0).sum()):5d}"
-                f" / {pairs.numel()}, min centre distance "
-                f"{float(min_pair_distance(position).min()):.3f} (2r = "
-                f"{2 * params.agent_radius:.3f})")
+        line = (
+            f"{'shield' if shield else 'no shield':>9}: collision pair-steps "
+            f"{int(pairs.sum()):6d}, env-steps with a collision {int((pairs > 0).sum()):5d}"
+            f" / {pairs.numel()}, min centre distance "
+            f"{float(min_pair_distance(position).min()):.3f} (2r = "
+            f"{2 * params.agent_radius:.3f})"
+        )
         if shield:
             group = rollout["next", GROUP]
-            line += (f", intervention rate {float(group['shield_intervened'].float().mean()):.3f}"
-                     f", infeasible QPs {int(group['shield_infeasible'].sum())}")
+            line += (
+                f", intervention rate {float(group['shield_intervened'].float().mean()):.3f}"
+                f", infeasible QPs {int(group['shield_infeasible'].sum())}"
+            )
         print(f"{line}  [{elapsed:.1f}s]")
 
 

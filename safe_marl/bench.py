@@ -47,8 +47,13 @@ from safe_marl.safety.reference import solve_reference
 CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
 
 
-def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 1,
-                   min_total: float = 0.25, max_repeats: int = 200) -> float:
+def median_seconds(
+    fn: Callable[[], object],
+    repeats: int,
+    warmup: int = 1,
+    min_total: float = 0.25,
+    max_repeats: int = 200,
+) -> float:
     """Median wall time of ``fn`` over at least ``repeats`` calls, more for fast calls (until
     ``min_total`` seconds, at most ``max_repeats``): a median of 5 sub-millisecond calls moves by
     2x on this noisy machine."""
@@ -62,8 +67,9 @@ def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 1,
     return statistics.median(times)
 
 
-def random_instances(batch: int, rows: int, dtype: torch.dtype, seed: int = 0
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def random_instances(
+    batch: int, rows: int, dtype: torch.dtype, seed: int = 0
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Feasible shield-like QPs: nominal actions around the bound, rows cutting some off
     (the infeasible fallback is rare in the shield and costs a bisection; not timed here)."""
     g = torch.Generator().manual_seed(seed)
@@ -75,17 +81,21 @@ def random_instances(batch: int, rows: int, dtype: torch.dtype, seed: int = 0
 
 def _table(rows: Sequence[dict], columns: Sequence[str], markdown: bool = False) -> str:
     """Rows as an aligned text table, or as a Markdown table."""
+
     def fmt(v: object) -> str:
         if isinstance(v, float):
             return f"{v:.2e}" if 0 < abs(v) < 1e-2 else f"{v:,.2f}" if abs(v) < 100 else f"{v:,.0f}"
         return "" if v is None else str(v)
+
     cells = [[fmt(r.get(c)) for c in columns] for r in rows]
     if markdown:
         lines = [list(columns), ["---"] * len(columns), *cells]
         return "\n".join("| " + " | ".join(line) + " |" for line in lines)
     widths = [max(len(c), *(len(row[i]) for row in cells)) for i, c in enumerate(columns)]
-    return "\n".join("  ".join(v.rjust(w) for v, w in zip(line, widths, strict=True))
-                     for line in [list(columns), *cells])
+    return "\n".join(
+        "  ".join(v.rjust(w) for v, w in zip(line, widths, strict=True))
+        for line in [list(columns), *cells]
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -97,8 +107,14 @@ def _box_qp(u: torch.Tensor, A: torch.Tensor, b: torch.Tensor, a_max: float = 1.
     n, d = u.shape
     eye = torch.eye(d, dtype=u.dtype).expand(n, d, d)
     empty = torch.empty(0, dtype=u.dtype)
-    return (eye, -u, torch.cat([A, eye, -eye], 1),
-            torch.cat([b, torch.full((n, 2 * d), a_max, dtype=u.dtype)], 1), empty, empty)
+    return (
+        eye,
+        -u,
+        torch.cat([A, eye, -eye], 1),
+        torch.cat([b, torch.full((n, 2 * d), a_max, dtype=u.dtype)], 1),
+        empty,
+        empty,
+    )
 
 
 def _qpth() -> Callable | None:
@@ -106,6 +122,7 @@ def _qpth() -> Callable | None:
     if importlib.util.find_spec("qpth") is None:
         return None
     from qpth.qp import QPFunction
+
     return QPFunction(verbose=-1, eps=1e-12, maxIter=50)
 
 
@@ -115,6 +132,7 @@ def _ours(inst: tuple, bound: str, compile: bool, backward: bool) -> Callable[[]
         action = solve_safety_qp(u, A, b, bound=bound, compile=compile).action
         if backward:
             action.sum().backward()
+
     return run
 
 
@@ -126,12 +144,19 @@ def _qpth_run(qpth: Callable, inst: tuple, backward: bool) -> Callable[[], objec
             action = qpth(*_box_qp(u, A, b))
         if backward:
             action.sum().backward()
+
     return run
 
 
-def bench_shield(batches: list[int], row_counts: list[int], dtypes: list[torch.dtype],
-                 compiles: list[bool], repeats: int, reference_n: int, qpth_max_batch: int
-                 ) -> list[dict]:
+def bench_shield(
+    batches: list[int],
+    row_counts: list[int],
+    dtypes: list[torch.dtype],
+    compiles: list[bool],
+    repeats: int,
+    reference_n: int,
+    qpth_max_batch: int,
+) -> list[dict]:
     """Agent-QPs per second of our solver next to per-instance ``qpsolvers`` and batched qpth.
 
     Per bound and row count: the references solve ``reference_n`` float64 instances one at a
@@ -143,17 +168,28 @@ def bench_shield(batches: list[int], row_counts: list[int], dtypes: list[torch.d
         solvers = ("clarabel",) if bound == "norm" else ("daqp", "quadprog", "clarabel")
         for rows in row_counts:
             u, A, b = random_instances(reference_n, rows, torch.float64, seed=1)
-            rate = {s: reference_n / median_seconds(functools.partial(
-                solve_reference, u, A, b, bound=bound, solver=s), max(1, repeats // 2), 0)
-                for s in solvers}
+            rate = {
+                s: reference_n
+                / median_seconds(
+                    functools.partial(solve_reference, u, A, b, bound=bound, solver=s),
+                    max(1, repeats // 2),
+                    0,
+                )
+                for s in solvers
+            }
             ref, feasible = solve_reference(u, A, b, bound=bound, solver=solvers[0])
             best = max(rate, key=rate.get)
 
             def error(action: torch.Tensor, ref=ref, feasible=feasible) -> float:
                 return float(np.abs(action.detach().numpy() - ref)[feasible].max())
 
-            common = dict(bound=bound, rows=rows, reference=best, reference_qps=rate[best],
-                          reference_all={s: round(r) for s, r in rate.items()})
+            common = dict(
+                bound=bound,
+                rows=rows,
+                reference=best,
+                reference_qps=rate[best],
+                reference_all={s: round(r) for s, r in rate.items()},
+            )
             err = error(solve_safety_qp(u, A, b, bound=bound).action)
             qpth_err = error(qpth(*_box_qp(u, A, b))) if qpth and bound == "box" else None
             for batch in batches:
@@ -164,18 +200,39 @@ def bench_shield(batches: list[int], row_counts: list[int], dtypes: list[torch.d
                     for compile in [c for c in compiles if not c or dtype == torch.float32]:
                         for backward in (False, True):
                             sec = median_seconds(_ours(inst, bound, compile, backward), repeats)
-                            out.append(dict(common, solver="ours", batch=batch,
-                                            dtype=str(dtype)[6:], compile=compile,
-                                            backward=backward, qps=batch / sec, ms=sec * 1e3,
-                                            speedup=batch / sec / rate[best], max_error=err))
+                            out.append(
+                                dict(
+                                    common,
+                                    solver="ours",
+                                    batch=batch,
+                                    dtype=str(dtype)[6:],
+                                    compile=compile,
+                                    backward=backward,
+                                    qps=batch / sec,
+                                    ms=sec * 1e3,
+                                    speedup=batch / sec / rate[best],
+                                    max_error=err,
+                                )
+                            )
                     if qpth and bound == "box" and batch <= qpth_max_batch:
                         for backward in (False, True):
-                            sec = median_seconds(_qpth_run(qpth, inst, backward),
-                                                 max(1, repeats // 2))
-                            out.append(dict(common, solver="qpth", batch=batch,
-                                            dtype=str(dtype)[6:], compile=False,
-                                            backward=backward, qps=batch / sec, ms=sec * 1e3,
-                                            speedup=batch / sec / rate[best], max_error=qpth_err))
+                            sec = median_seconds(
+                                _qpth_run(qpth, inst, backward), max(1, repeats // 2)
+                            )
+                            out.append(
+                                dict(
+                                    common,
+                                    solver="qpth",
+                                    batch=batch,
+                                    dtype=str(dtype)[6:],
+                                    compile=False,
+                                    backward=backward,
+                                    qps=batch / sec,
+                                    ms=sec * 1e3,
+                                    speedup=batch / sec / rate[best],
+                                    max_error=qpth_err,
+                                )
+                            )
     return out
 
 
@@ -200,8 +257,9 @@ def _rollout(env, steps: int) -> Callable[[], None]:
     return run
 
 
-def _step_rates(envs: dict[str, object], steps: int, repeats: int, agents: int,
-                rounds: int = 3) -> dict[str, float]:
+def _step_rates(
+    envs: dict[str, object], steps: int, repeats: int, agents: int, rounds: int = 3
+) -> dict[str, float]:
     """Agent-steps per second of each env's :func:`_rollout`: the median of ``rounds``
     interleaved rounds, each timing every env in turn (:func:`median_seconds`), so that a slow
     spell of the machine hits all of them, not the one measured during it."""
@@ -210,8 +268,10 @@ def _step_rates(envs: dict[str, object], steps: int, repeats: int, agents: int,
     for _ in range(rounds):
         for name, run in runs.items():
             seconds[name].append(median_seconds(run, repeats))
-    return {name: envs[name].batch_size.numel() * agents * steps / statistics.median(times)
-            for name, times in seconds.items()}
+    return {
+        name: envs[name].batch_size.numel() * agents * steps / statistics.median(times)
+        for name, times in seconds.items()
+    }
 
 
 def _vmas_env(num_envs: int, n_agents: int):
@@ -219,8 +279,15 @@ def _vmas_env(num_envs: int, n_agents: int):
     agents, a goal each, agent-agent collisions; its 12-ray LiDAR is part of its step), with
     ``PatrolEnv``'s episode length so that both reset as often."""
     from torchrl.envs.libs.vmas import VmasEnv
-    return VmasEnv("navigation", num_envs=num_envs, n_agents=n_agents, continuous_actions=True,
-                   max_steps=PatrolConfig().max_steps, seed=0)
+
+    return VmasEnv(
+        "navigation",
+        num_envs=num_envs,
+        n_agents=n_agents,
+        continuous_actions=True,
+        max_steps=PatrolConfig().max_steps,
+        seed=0,
+    )
 
 
 def bench_env(sizes: list[int], steps: int, repeats: int) -> list[dict]:
@@ -235,8 +302,9 @@ def bench_env(sizes: list[int], steps: int, repeats: int) -> list[dict]:
         for compile in (False, True):
             cfg, suffix = PatrolConfig(compile=compile), "_compiled" if compile else ""
             envs["patrol" + suffix] = make_env(cfg, ShieldConfig(enabled=False), num_envs, 0)
-            envs["patrol_shield" + suffix] = make_env(cfg, ShieldConfig(compile=compile),
-                                                      num_envs, 0)
+            envs["patrol_shield" + suffix] = make_env(
+                cfg, ShieldConfig(compile=compile), num_envs, 0
+            )
         if has_vmas:
             envs["vmas_navigation"] = _vmas_env(num_envs, row["agents"])
         row.update(_step_rates(envs, steps, repeats, row["agents"]))
@@ -264,8 +332,15 @@ def _grid_states(envs: int, n: int) -> tuple[torch.Tensor, torch.Tensor]:
     return pos, torch.randn(envs, n, 2, generator=g) * 0.1
 
 
-def bench_scaling(env_agents: list[int], shield_agents: list[int], k_nearest: int,
-                  all_pairs_max: int, envs: int, steps: int, repeats: int) -> list[dict]:
+def bench_scaling(
+    env_agents: list[int],
+    shield_agents: list[int],
+    k_nearest: int,
+    all_pairs_max: int,
+    envs: int,
+    steps: int,
+    repeats: int,
+) -> list[dict]:
     """Microseconds per agent of the shield (grid states, ``envs`` copies, walls, no obstacles)
     and of the ``PatrolEnv`` step, with ``k_nearest`` neighbours and with all pairs."""
     out = []
@@ -278,16 +353,28 @@ def bench_scaling(env_agents: list[int], shield_agents: list[int], k_nearest: in
             if n in shield_agents:
                 pos, vel = _grid_states(envs, n)
                 act = torch.randn(envs, n, 2, generator=torch.Generator().manual_seed(0))
-                filt = CBFSafetyFilter(agent_radius=0.05, a_max=1.0, barrier=barrier,
-                                       arena_half_size=float(pos.abs().max()) + 0.5)
+                filt = CBFSafetyFilter(
+                    agent_radius=0.05,
+                    a_max=1.0,
+                    barrier=barrier,
+                    arena_half_size=float(pos.abs().max()) + 0.5,
+                )
                 sec = median_seconds(functools.partial(filt, act, pos, vel), repeats)
                 row["shield_us_per_agent"] = sec / (envs * n) * 1e6
             if n in env_agents:
                 cfg = PatrolConfig(n_agents=n, arena_half_size=max(1.0, 0.4 * n**0.5))
                 rates = _step_rates(
-                    {key: make_env(cfg, ShieldConfig(enabled=shield, barrier=barrier), envs, 0)
-                     for key, shield in (("env_us_per_agent", False),
-                                         ("env_shield_us_per_agent", True))}, steps, repeats, n)
+                    {
+                        key: make_env(cfg, ShieldConfig(enabled=shield, barrier=barrier), envs, 0)
+                        for key, shield in (
+                            ("env_us_per_agent", False),
+                            ("env_shield_us_per_agent", True),
+                        )
+                    },
+                    steps,
+                    repeats,
+                    n,
+                )
                 row.update({key: 1e6 / rate for key, rate in rates.items()})
             out.append(row)
     return out
@@ -309,28 +396,50 @@ def _config(overrides: list[str]) -> Config:
 PROFILE_SHARES = {
     "collection": [("collectors/_single.py", "rollout")],
     "shield (in collection)": [("safe_marl/safety/shield.py", "_inv_call")],
-    "optimisation": [("objectives/ddpg.py", "forward"), ("autograd/graph.py",
-                     "_engine_run_backward"), ("optim/adam.py", "step"),
-                     ("nn/utils/clip_grad.py", "clip_grad_norm_"), ("objectives/utils.py", "step")],
-    "replay buffer": [("replay_buffers/tensordict.py", "extend"),
-                      ("replay_buffers/tensordict.py", "sample")],
+    "optimisation": [
+        ("objectives/ddpg.py", "forward"),
+        ("autograd/graph.py", "_engine_run_backward"),
+        ("optim/adam.py", "step"),
+        ("nn/utils/clip_grad.py", "clip_grad_norm_"),
+        ("objectives/utils.py", "step"),
+    ],
+    "replay buffer": [
+        ("replay_buffers/tensordict.py", "extend"),
+        ("replay_buffers/tensordict.py", "sample"),
+    ],
 }
 
 
 def _cumulative(stats: pstats.Stats, spec: list[tuple[str, str]]) -> float:
-    return sum(max((cum for (file, _, func), (_, _, _, cum, _) in stats.stats.items()
-                    if func == name and fragment in file), default=0.0)
-               for fragment, name in spec)
+    return sum(
+        max(
+            (
+                cum
+                for (file, _, func), (_, _, _, cum, _) in stats.stats.items()
+                if func == name and fragment in file
+            ),
+            default=0.0,
+        )
+        for fragment, name in spec
+    )
 
 
 def bench_training(experiments: list[str], episodes: int, full_run: bool) -> list[dict]:
     """Frames and gradient updates per second of short runs, and a cProfile of where the wall
     time goes; with ``full_run`` the peak resident memory of a whole default run."""
     from safe_marl.training import train
+
     out = []
     for experiment in experiments:
-        cfg = _config([f"+experiment={experiment}", f"train.episodes={episodes}",
-                       "train.eval_every=0", "train.eval_episodes=2", "train.checkpoint_every=0"])
+        cfg = _config(
+            [
+                f"+experiment={experiment}",
+                f"train.episodes={episodes}",
+                "train.eval_every=0",
+                "train.eval_episodes=2",
+                "train.checkpoint_every=0",
+            ]
+        )
         with tempfile.TemporaryDirectory() as tmp:
             profiler = cProfile.Profile()
             start = time.perf_counter()
@@ -339,9 +448,13 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
         stats = pstats.Stats(profiler)
         batches = -(-episodes // cfg.train.num_envs)
         frames = batches * cfg.train.num_envs * cfg.env.max_steps
-        row = dict(experiment=experiment, episodes=episodes, wall_s=wall,
-                   frames_per_s=frames / wall,
-                   updates_per_s=batches * cfg.algorithm.updates_per_batch / wall)
+        row = dict(
+            experiment=experiment,
+            episodes=episodes,
+            wall_s=wall,
+            frames_per_s=frames / wall,
+            updates_per_s=batches * cfg.algorithm.updates_per_batch / wall,
+        )
         for share, spec in PROFILE_SHARES.items():
             row[share] = _cumulative(stats, spec) / wall
         out.append(row)
@@ -349,15 +462,29 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
         for experiment in experiments:
             with tempfile.TemporaryDirectory() as tmp:
                 start = time.perf_counter()
-                child = subprocess.Popen([sys.executable, "train.py", f"+experiment={experiment}",
-                                          f"hydra.run.dir={tmp}"], cwd=CONF_DIR.parent,
-                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                child = subprocess.Popen(
+                    [
+                        sys.executable,
+                        "train.py",
+                        f"+experiment={experiment}",
+                        f"hydra.run.dir={tmp}",
+                    ],
+                    cwd=CONF_DIR.parent,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
                 _, status, usage = os.wait4(child.pid, 0)  # this child's own peak memory
                 wall = time.perf_counter() - start
             if status:
                 raise RuntimeError(f"train.py +experiment={experiment} failed ({status})")
-            out.append(dict(experiment=experiment, episodes=5000, wall_s=wall,
-                            peak_rss_mb=usage.ru_maxrss / 1024))
+            out.append(
+                dict(
+                    experiment=experiment,
+                    episodes=5000,
+                    wall_s=wall,
+                    peak_rss_mb=usage.ru_maxrss / 1024,
+                )
+            )
     return out
 
 
@@ -366,25 +493,55 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
 
 def _hardware() -> str:
     cpuinfo = Path("/proc/cpuinfo")
-    models = [line.split(":", 1)[1].strip() for line in cpuinfo.read_text().splitlines()
-              if line.startswith("model name")] if cpuinfo.exists() else []
-    return (f"{models[0] if models else platform.processor() or platform.machine()}, "
-            f"{os.cpu_count()} cores, {torch.get_num_threads()} torch thread(s), "
-            f"torch {torch.__version__}, Python {platform.python_version()}")
+    models = (
+        [
+            line.split(":", 1)[1].strip()
+            for line in cpuinfo.read_text().splitlines()
+            if line.startswith("model name")
+        ]
+        if cpuinfo.exists()
+        else []
+    )
+    return (
+        f"{models[0] if models else platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores, {torch.get_num_threads()} torch thread(s), "
+        f"torch {torch.__version__}, Python {platform.python_version()}"
+    )
 
 
 #: each part's table: title and columns (``None``: every key of its rows)
 TABLES = {
-    "shield": ("Shield solver: agent-QPs per second (reference: the fastest per-instance "
-               "backend, float64)",
-               ["bound", "rows", "solver", "batch", "dtype", "compile", "backward", "qps", "ms",
-                "reference", "reference_qps", "speedup", "max_error"]),
+    "shield": (
+        "Shield solver: agent-QPs per second (reference: the fastest per-instance "
+        "backend, float64)",
+        [
+            "bound",
+            "rows",
+            "solver",
+            "batch",
+            "dtype",
+            "compile",
+            "backward",
+            "qps",
+            "ms",
+            "reference",
+            "reference_qps",
+            "speedup",
+            "max_error",
+        ],
+    ),
     "env": ("Environment: agent-steps per second", None),
-    "scaling": ("Scaling: microseconds per agent",
-                ["agents", "k_nearest", "shield_us_per_agent", "env_us_per_agent",
-                 "env_shield_us_per_agent"]),
-    "training": ("Training: short runs (shares of wall time from cProfile) and whole runs",
-                 None),
+    "scaling": (
+        "Scaling: microseconds per agent",
+        [
+            "agents",
+            "k_nearest",
+            "shield_us_per_agent",
+            "env_us_per_agent",
+            "env_shield_us_per_agent",
+        ],
+    ),
+    "training": ("Training: short runs (shares of wall time from cProfile) and whole runs", None),
 }
 
 
@@ -396,8 +553,9 @@ def markdown(result: dict) -> str:
             rows = result[part]
             columns = columns or list(dict.fromkeys(k for r in rows for k in r))
             measured_on = result.get("part_hardware", {}).get(part, result["hardware"])
-            out.append(f"{title}\n\nMeasured on: {measured_on}\n\n"
-                       f"{_table(rows, columns, markdown=True)}")
+            out.append(
+                f"{title}\n\nMeasured on: {measured_on}\n\n{_table(rows, columns, markdown=True)}"
+            )
     return "\n\n".join(out) + "\n"
 
 
@@ -406,15 +564,24 @@ def main(argv: list[str] | None = None) -> dict:
     parts = list(TABLES)
     parser.add_argument("--parts", nargs="+", default=parts, choices=parts)
     parser.add_argument("--quick", action="store_true", help="small sizes, about a minute")
-    parser.add_argument("--full-run", action="store_true",
-                        help="training: also one whole 5,000-episode run per experiment "
-                             "(peak memory; ~7 and ~3 minutes)")
-    parser.add_argument("--merge", action="store_true",
-                        help="keep the other parts of an existing --out file")
+    parser.add_argument(
+        "--full-run",
+        action="store_true",
+        help="training: also one whole 5,000-episode run per experiment "
+        "(peak memory; ~7 and ~3 minutes)",
+    )
+    parser.add_argument(
+        "--merge", action="store_true", help="keep the other parts of an existing --out file"
+    )
     parser.add_argument("--out", default="outputs/bench/bench.json")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    parser.add_argument("--rows", type=int, nargs="+", default=None,
-                        help="shield: row counts (default 4 8 16; --quick: 8)")
+    parser.add_argument(
+        "--rows",
+        type=int,
+        nargs="+",
+        default=None,
+        help="shield: row counts (default 4 8 16; --quick: 8)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     quick = args.quick
@@ -429,16 +596,28 @@ def main(argv: list[str] | None = None) -> dict:
             batches=[256, 4096] if quick else [256, 4096, 65536],
             row_counts=args.rows or ([8] if quick else [4, 8, 16]),
             dtypes=[torch.float32] if quick else [torch.float32, torch.float64],
-            compiles=[False] if quick else [False, True], repeats=repeats,
-            reference_n=100 if quick else 1000, qpth_max_batch=256 if quick else 4096),
-        "env": lambda: bench_env([64, 1024] if quick else [64, 256, 1024, 4096, 16384],
-                                 steps=5 if quick else 20, repeats=repeats),
+            compiles=[False] if quick else [False, True],
+            repeats=repeats,
+            reference_n=100 if quick else 1000,
+            qpth_max_batch=256 if quick else 4096,
+        ),
+        "env": lambda: bench_env(
+            [64, 1024] if quick else [64, 256, 1024, 4096, 16384],
+            steps=5 if quick else 20,
+            repeats=repeats,
+        ),
         "scaling": lambda: bench_scaling(
             env_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64],
-            shield_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64, 128, 256], k_nearest=4,
-            all_pairs_max=8 if quick else 32, envs=16, steps=3 if quick else 5, repeats=3),
-        "training": lambda: bench_training(["patrol_cbf", "patrol_maddpg"],
-                                           episodes=50 if quick else 500, full_run=args.full_run),
+            shield_agents=[2, 8] if quick else [2, 4, 8, 16, 32, 64, 128, 256],
+            k_nearest=4,
+            all_pairs_max=8 if quick else 32,
+            envs=16,
+            steps=3 if quick else 5,
+            repeats=3,
+        ),
+        "training": lambda: bench_training(
+            ["patrol_cbf", "patrol_maddpg"], episodes=50 if quick else 500, full_run=args.full_run
+        ),
     }
     for part in parts:
         if part in args.parts:

@@ -24,14 +24,22 @@ from safe_marl.safety.constraints import sampled_data_margin
 from safe_marl.stress import measure
 
 #: open space: a wall 100 away from the 2 x 2 (3 x 3 for long delays) spawn area, no obstacles
-OPEN_SPACE = dict(n_obstacles=0, obstacle_positions=[], arena_half_size=100.0,
-                  spawn_half_size=1.5)
+OPEN_SPACE = dict(n_obstacles=0, obstacle_positions=[], arena_half_size=100.0, spawn_half_size=1.5)
 #: the paper's inverse barrier, which these studies measure (the sensing-radius and delay
 #: bounds below are derived for it)
-PAPER = dict(barrier="inverse", gamma=1.0,
-             margin=sampled_data_margin("inverse", PatrolConfig.a_max, PatrolConfig.dt))
-COUNTS = ("violating_agent_steps", "agent_noncooperative_steps", "agent_agent_steps",
-          "agent_obstacle_steps", "agent_wall_steps", "infeasible_steps")
+PAPER = dict(
+    barrier="inverse",
+    gamma=1.0,
+    margin=sampled_data_margin("inverse", PatrolConfig.a_max, PatrolConfig.dt),
+)
+COUNTS = (
+    "violating_agent_steps",
+    "agent_noncooperative_steps",
+    "agent_agent_steps",
+    "agent_obstacle_steps",
+    "agent_wall_steps",
+    "infeasible_steps",
+)
 
 
 def minimal_radius(speed: float, env: PatrolConfig, barrier: BarrierConfig) -> dict[str, float]:
@@ -64,24 +72,43 @@ def adversary_rows(agent_steps: int, seed: int) -> list[dict]:
     rows = []
     kappa_a_max = BarrierConfig.braking_fraction * PatrolConfig.a_max
     # (arena, pursuer bound, bound the barrier assumes)
-    cases = [("open", 0.25, 0.25), ("open", 0.45, 0.45), ("open", 0.75, 0.45),
-             ("patrol", 0.25, 0.25)]
+    cases = [
+        ("open", 0.25, 0.25),
+        ("open", 0.45, 0.45),
+        ("open", 0.75, 0.45),
+        ("patrol", 0.25, 0.25),
+    ]
     for arena, a_b, assumed in cases:
         extra = OPEN_SPACE if arena == "open" else dict(random_obstacles=True)
-        env = PatrolConfig(n_agents=3, checkin_agents=[0], noncooperative_agents=[2],
-                           noncooperative_a_max=a_b, **extra)
+        env = PatrolConfig(
+            n_agents=3,
+            checkin_agents=[0],
+            noncooperative_agents=[2],
+            noncooperative_a_max=a_b,
+            **extra,
+        )
         for policy in ("nearest", "random"):
             for treatment in ("none", "cooperative", "noncooperative"):
-                shield = ShieldConfig(enabled=treatment != "none",
-                                      noncooperative_barrier=treatment == "noncooperative",
-                                      barrier=BarrierConfig(noncooperative_a_max=assumed,
-                                                            **PAPER))
+                shield = ShieldConfig(
+                    enabled=treatment != "none",
+                    noncooperative_barrier=treatment == "noncooperative",
+                    barrier=BarrierConfig(noncooperative_a_max=assumed, **PAPER),
+                )
                 r = measure(env, shield, policy, agent_steps, num_envs=128, seed=seed)
-                rows.append(dict(part="adversary", arena=arena, pursuer_a_max=a_b,
-                                 assumed_a_max=assumed, within_condition=a_b < kappa_a_max,
-                                 treatment=treatment, **r))
-                print_row(rows[-1], ("arena", "pursuer_a_max", "assumed_a_max", "policy",
-                                     "treatment"))
+                rows.append(
+                    dict(
+                        part="adversary",
+                        arena=arena,
+                        pursuer_a_max=a_b,
+                        assumed_a_max=assumed,
+                        within_condition=a_b < kappa_a_max,
+                        treatment=treatment,
+                        **r,
+                    )
+                )
+                print_row(
+                    rows[-1], ("arena", "pursuer_a_max", "assumed_a_max", "policy", "treatment")
+                )
     return rows
 
 
@@ -93,8 +120,15 @@ def radius_rows(agent_steps: int, seed: int) -> list[dict]:
     for radius in (0.05, 0.1, 0.2, 0.3, 0.4, 0.7, math.inf):
         shield = ShieldConfig(barrier=BarrierConfig(sensing_radius=radius, **PAPER))
         r = measure(env, shield, "nearest", agent_steps, num_envs=128, seed=seed)
-        rows.append(dict(part="radius", radius=radius, derived_agents=bound["agents"],
-                         derived_obstacles_walls=bound["obstacles_walls"], **r))
+        rows.append(
+            dict(
+                part="radius",
+                radius=radius,
+                derived_agents=bound["agents"],
+                derived_obstacles_walls=bound["obstacles_walls"],
+                **r,
+            )
+        )
         print_row(rows[-1], ("radius",))
     return rows
 
@@ -106,19 +140,28 @@ def delay_rows(agent_steps: int, seed: int) -> list[dict]:
         tau = delay * PatrolConfig.dt
         error = prediction_error(delay, PatrolConfig())
         # starts clear of the enlarged required distance, the same for every treatment
-        env = PatrolConfig(n_agents=4, checkin_agents=[0], start_clearance=0.05 + error,
-                           **OPEN_SPACE)
-        treatments = {"raw": BarrierConfig(**PAPER),
-                      "predicted": BarrierConfig(neighbour_lag=tau, **PAPER),
-                      "predicted + margin": BarrierConfig(neighbour_lag=tau,
-                                                          neighbour_margin=error, **PAPER)}
+        env = PatrolConfig(
+            n_agents=4, checkin_agents=[0], start_clearance=0.05 + error, **OPEN_SPACE
+        )
+        treatments = {
+            "raw": BarrierConfig(**PAPER),
+            "predicted": BarrierConfig(neighbour_lag=tau, **PAPER),
+            "predicted + margin": BarrierConfig(neighbour_lag=tau, neighbour_margin=error, **PAPER),
+        }
         for name, barrier in treatments.items():
             if delay == 0 and name != "raw":
                 continue
             shield = ShieldConfig(barrier=barrier, sensing_delay=delay)
             r = measure(env, shield, "nearest", agent_steps, num_envs=128, seed=seed)
-            rows.append(dict(part="delay", delay_steps=delay, treatment=name,
-                             neighbour_margin=barrier.neighbour_margin, **r))
+            rows.append(
+                dict(
+                    part="delay",
+                    delay_steps=delay,
+                    treatment=name,
+                    neighbour_margin=barrier.neighbour_margin,
+                    **r,
+                )
+            )
             print_row(rows[-1], ("delay_steps", "treatment"))
     return rows
 
@@ -126,66 +169,145 @@ def delay_rows(agent_steps: int, seed: int) -> list[dict]:
 def print_row(row: dict, keys: tuple[str, ...]) -> None:
     settings = " ".join(f"{k}={row[k]}" for k in keys)
     counts = " ".join(f"{k.removesuffix('_steps')}={row[k]}" for k in COUNTS)
-    print(f"[{row['part']}] {settings} {row['agent_steps']} agent-steps: {counts} "
-          f"min_gap={row['min_gap']:.4f} max_speed={row['max_speed']:.2f} "
-          f"({row['seconds']:.1f} s)", flush=True)
+    print(
+        f"[{row['part']}] {settings} {row['agent_steps']} agent-steps: {counts} "
+        f"min_gap={row['min_gap']:.4f} max_speed={row['max_speed']:.2f} "
+        f"({row['seconds']:.1f} s)",
+        flush=True,
+    )
 
 
 def markdown(rows: list[dict]) -> str:
     """The three tables of ``beyond.md``."""
+
     def table(header: list[str], body: list[list[str]]) -> list[str]:
-        return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
-                *("| " + " | ".join(r) + " |" for r in body), ""]
+        return [
+            "| " + " | ".join(header) + " |",
+            "|" + "---|" * len(header),
+            *("| " + " | ".join(r) + " |" for r in body),
+            "",
+        ]
 
     def fmt(x: float) -> str:
         return "inf" if math.isinf(x) else f"{x:g}"
 
     def by_kind(r: dict) -> str:
-        return (f"{r['agent_agent_steps']:,} / {r['agent_obstacle_steps']:,} / "
-                f"{r['agent_wall_steps']:,}")
+        return (
+            f"{r['agent_agent_steps']:,} / {r['agent_obstacle_steps']:,} / "
+            f"{r['agent_wall_steps']:,}"
+        )
 
-    lines = ["# Beyond the paper: pursuers, sensing radius, sensing delay", "",
-             "Produced by `python -m safe_marl.beyond`; counts are agent-steps of the "
-             "cooperative agents whose gap to the named kind is <= d_s = 0.075.", ""]
+    lines = [
+        "# Beyond the paper: pursuers, sensing radius, sensing delay",
+        "",
+        "Produced by `python -m safe_marl.beyond`; counts are agent-steps of the "
+        "cooperative agents whose gap to the named kind is <= d_s = 0.075.",
+        "",
+    ]
     adv = [r for r in rows if r["part"] == "adversary"]
     if adv:
-        lines += ["## Non-cooperative pursuer", "",
-                  "Two shielded agents, one scripted pursuer; the barrier needs "
-                  "`braking_fraction * a_max = 0.5` > the pursuer's bound.", ""]
-        lines += table(["arena", "pursuer a_max (assumed)", "within condition", "nominal",
-                        "treatment", "agent-steps", "vs pursuer", "vs agents / obstacles / "
-                        "walls", "min gap to pursuer", "infeasible QPs"],
-                       [[r["arena"], f"{r['pursuer_a_max']:g} ({r['assumed_a_max']:g})",
-                         "yes" if r["within_condition"] else "no", r["policy"], r["treatment"],
-                         f"{r['agent_steps']:,}", f"**{r['agent_noncooperative_steps']:,}**",
-                         by_kind(r), f"{r['min_gap_noncooperative']:.4f}",
-                         f"{r['infeasible_steps']:,}"] for r in adv])
+        lines += [
+            "## Non-cooperative pursuer",
+            "",
+            "Two shielded agents, one scripted pursuer; the barrier needs "
+            "`braking_fraction * a_max = 0.5` > the pursuer's bound.",
+            "",
+        ]
+        lines += table(
+            [
+                "arena",
+                "pursuer a_max (assumed)",
+                "within condition",
+                "nominal",
+                "treatment",
+                "agent-steps",
+                "vs pursuer",
+                "vs agents / obstacles / walls",
+                "min gap to pursuer",
+                "infeasible QPs",
+            ],
+            [
+                [
+                    r["arena"],
+                    f"{r['pursuer_a_max']:g} ({r['assumed_a_max']:g})",
+                    "yes" if r["within_condition"] else "no",
+                    r["policy"],
+                    r["treatment"],
+                    f"{r['agent_steps']:,}",
+                    f"**{r['agent_noncooperative_steps']:,}**",
+                    by_kind(r),
+                    f"{r['min_gap_noncooperative']:.4f}",
+                    f"{r['infeasible_steps']:,}",
+                ]
+                for r in adv
+            ],
+        )
     rad = [r for r in rows if r["part"] == "radius"]
     if rad:
-        lines += ["## Sensing radius", "",
-                  f"Four agents, patrol arena with random obstacles, speeds capped at 0.5, "
-                  f"nominal: attack the nearest entity. Derived minimal radius: "
-                  f"{rad[0]['derived_agents']:.3f} (agent pairs), "
-                  f"{rad[0]['derived_obstacles_walls']:.3f} (obstacles, walls).", ""]
-        lines += table(["sensing radius", "agent-steps", "violating", "agents / obstacles / "
-                        "walls", "min gap", "infeasible QPs"],
-                       [[fmt(r["radius"]), f"{r['agent_steps']:,}",
-                         f"**{r['violating_agent_steps']:,}**", by_kind(r),
-                         f"{r['min_gap']:.4f}",
-                         f"{r['infeasible_steps']:,}"] for r in rad])
+        lines += [
+            "## Sensing radius",
+            "",
+            f"Four agents, patrol arena with random obstacles, speeds capped at 0.5, "
+            f"nominal: attack the nearest entity. Derived minimal radius: "
+            f"{rad[0]['derived_agents']:.3f} (agent pairs), "
+            f"{rad[0]['derived_obstacles_walls']:.3f} (obstacles, walls).",
+            "",
+        ]
+        lines += table(
+            [
+                "sensing radius",
+                "agent-steps",
+                "violating",
+                "agents / obstacles / walls",
+                "min gap",
+                "infeasible QPs",
+            ],
+            [
+                [
+                    fmt(r["radius"]),
+                    f"{r['agent_steps']:,}",
+                    f"**{r['violating_agent_steps']:,}**",
+                    by_kind(r),
+                    f"{r['min_gap']:.4f}",
+                    f"{r['infeasible_steps']:,}",
+                ]
+                for r in rad
+            ],
+        )
     dl = [r for r in rows if r["part"] == "delay"]
     if dl:
-        lines += ["## Sensing delay", "",
-                  "Four agents attacking each other in open space; each perceives the others "
-                  "`delay` steps late. `predicted`: constant-velocity prediction over the delay; "
-                  "`+ margin`: the prediction's position error `a_max tau^2 / 2` added to the "
-                  "agents' required distance.", ""]
-        lines += table(["delay (steps)", "treatment", "margin", "agent-steps",
-                        "agent-agent violations", "min gap", "infeasible QPs"],
-                       [[str(r["delay_steps"]), r["treatment"], f"{r['neighbour_margin']:.3f}",
-                         f"{r['agent_steps']:,}", f"**{r['agent_agent_steps']:,}**",
-                         f"{r['min_gap_agent']:.4f}", f"{r['infeasible_steps']:,}"]
-                        for r in dl])
+        lines += [
+            "## Sensing delay",
+            "",
+            "Four agents attacking each other in open space; each perceives the others "
+            "`delay` steps late. `predicted`: constant-velocity prediction over the delay; "
+            "`+ margin`: the prediction's position error `a_max tau^2 / 2` added to the "
+            "agents' required distance.",
+            "",
+        ]
+        lines += table(
+            [
+                "delay (steps)",
+                "treatment",
+                "margin",
+                "agent-steps",
+                "agent-agent violations",
+                "min gap",
+                "infeasible QPs",
+            ],
+            [
+                [
+                    str(r["delay_steps"]),
+                    r["treatment"],
+                    f"{r['neighbour_margin']:.3f}",
+                    f"{r['agent_steps']:,}",
+                    f"**{r['agent_agent_steps']:,}**",
+                    f"{r['min_gap_agent']:.4f}",
+                    f"{r['infeasible_steps']:,}",
+                ]
+                for r in dl
+            ],
+        )
     return "\n".join(lines)
 
 
@@ -195,8 +317,9 @@ PARTS = {"adversary": adversary_rows, "radius": radius_rows, "delay": delay_rows
 def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--parts", nargs="+", choices=list(PARTS), default=list(PARTS))
-    parser.add_argument("--agent-steps", type=int, default=100_000,
-                        help="cooperative agent-steps per row")
+    parser.add_argument(
+        "--agent-steps", type=int, default=100_000, help="cooperative agent-steps per row"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("outputs/paper"))
     args = parser.parse_args(argv)

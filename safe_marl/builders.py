@@ -17,11 +17,18 @@ NEIGHBOUR_ACCELERATION = ("agents", "applied_acceleration")
 def make_safety_filter(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> CBFSafetyFilter:
     """The patrol task's CBF filter: its agents, walls and action bound."""
     if shield_cfg.bound != "norm":
-        raise ValueError("shield.bound must be 'norm' for PatrolEnv: the env scales every action "
-                         "onto ||a|| <= a_max, which would move a box-bounded safe action")
-    return CBFSafetyFilter(env_cfg.agent_radius, env_cfg.a_max, shield_cfg.barrier,
-                           env_cfg.arena_half_size, bound=shield_cfg.bound,
-                           compile=shield_cfg.compile)
+        raise ValueError(
+            "shield.bound must be 'norm' for PatrolEnv: the env scales every action "
+            "onto ||a|| <= a_max, which would move a box-bounded safe action"
+        )
+    return CBFSafetyFilter(
+        env_cfg.agent_radius,
+        env_cfg.a_max,
+        shield_cfg.barrier,
+        env_cfg.arena_half_size,
+        bound=shield_cfg.bound,
+        compile=shield_cfg.compile,
+    )
 
 
 def shield_state_keys(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> dict[str, NestedKey]:
@@ -37,21 +44,23 @@ def shield_state_keys(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> dict[s
     return keys
 
 
-def make_env(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, num_envs: int, seed: int,
-             device: str = "cpu") -> EnvBase:
+def make_env(
+    env_cfg: PatrolConfig, shield_cfg: ShieldConfig, num_envs: int, seed: int, device: str = "cpu"
+) -> EnvBase:
     """``PatrolEnv``, wrapped in the ``CBFShield`` when ``shield_cfg.enabled``."""
     env = PatrolEnv(num_envs=num_envs, config=env_cfg, device=device, seed=seed)
     if not shield_cfg.enabled:
         return env
-    shield = CBFShield(make_safety_filter(env_cfg, shield_cfg),
-                       **shield_state_keys(env_cfg, shield_cfg))
+    shield = CBFShield(
+        make_safety_filter(env_cfg, shield_cfg), **shield_state_keys(env_cfg, shield_cfg)
+    )
     if shield_cfg.sensing_delay:
         return TransformedEnv(env, Compose(delayed_states(shield_cfg.sensing_delay), shield))
     return TransformedEnv(env, shield)
 
 
-def make_differentiable_shield(env_cfg: PatrolConfig, shield_cfg: ShieldConfig
-                               ) -> TensorDictModule:
+def make_differentiable_shield(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> TensorDictModule:
     """The same safety layer as a differentiable ``TensorDictModule`` for the actor loss."""
-    return make_safety_module(make_safety_filter(env_cfg, shield_cfg),
-                              **shield_state_keys(env_cfg, shield_cfg))
+    return make_safety_module(
+        make_safety_filter(env_cfg, shield_cfg), **shield_state_keys(env_cfg, shield_cfg)
+    )

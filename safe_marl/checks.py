@@ -11,6 +11,7 @@ def require_finite(config: Any, allow_inf: tuple[str, ...] = ()) -> None:
     """Raise ``ValueError`` naming the first float setting of the dataclass ``config`` (or float
     in a list setting) that is NaN, or infinite where its name is not in ``allow_inf``: an
     infinite gain or a NaN distance would silently switch the shield off."""
+
     def floats(value: Any):
         if isinstance(value, float):
             yield value
@@ -21,6 +22,8 @@ def require_finite(config: Any, allow_inf: tuple[str, ...] = ()) -> None:
     for field in dataclasses.fields(config):
         for value in floats(getattr(config, field.name)):
             if math.isnan(value) or (math.isinf(value) and field.name not in allow_inf):
-                raise ValueError(f"{type(config).__name__}.{field.name} must be finite"
-                                 f"{' or inf' if field.name in allow_inf else ''}, got "
-                                 f"{getattr(config, field.name)}")
+                raise ValueError(
+                    f"{type(config).__name__}.{field.name} must be finite"
+                    f"{' or inf' if field.name in allow_inf else ''}, got "
+                    f"{getattr(config, field.name)}"
+                )

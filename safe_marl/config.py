@@ -34,11 +34,14 @@ class ShieldConfig:
 
     def __post_init__(self) -> None:
         if self.learn_from not in ("safe", "nominal"):
-            raise ValueError(f"shield.learn_from must be 'safe' or 'nominal', got "
-                             f"{self.learn_from!r}")
+            raise ValueError(
+                f"shield.learn_from must be 'safe' or 'nominal', got {self.learn_from!r}"
+            )
         if self.learn_from == "nominal" and self.differentiable:
-            raise ValueError("shield.learn_from=nominal with shield.differentiable=true would fit "
-                             "the critic on nominal actions but train the actor at safe ones")
+            raise ValueError(
+                "shield.learn_from=nominal with shield.differentiable=true would fit "
+                "the critic on nominal actions but train the actor at safe ones"
+            )
         if self.sensing_delay < 0:
             raise ValueError(f"shield.sensing_delay must be >= 0 steps, got {self.sensing_delay}")
         if self.bound not in ("norm", "box"):
@@ -79,8 +82,9 @@ class LoggerConfig:
 
     def __post_init__(self) -> None:
         if self.backend not in ("csv", "tensorboard", "wandb"):
-            raise ValueError(f"logger.backend must be csv, tensorboard or wandb, got "
-                             f"{self.backend!r}")
+            raise ValueError(
+                f"logger.backend must be csv, tensorboard or wandb, got {self.backend!r}"
+            )
 
 
 @dataclass

@@ -24,8 +24,14 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-COUNTED = ("collision", "violations_agent", "violations_obstacle", "violations_wall",
-           "shield_interventions", "shield_infeasible")
+COUNTED = (
+    "collision",
+    "violations_agent",
+    "violations_obstacle",
+    "violations_wall",
+    "shield_interventions",
+    "shield_infeasible",
+)
 
 
 @dataclass
@@ -49,13 +55,15 @@ def load_runs(folder: Path) -> list[Run]:
     """Every run below ``folder`` that has an ``episodes.csv``, sorted by label and seed."""
     runs = []
     for table in sorted(folder.rglob("episodes.csv")):
-        config = OmegaConf.to_container(OmegaConf.load(table.parent / ".hydra" / "config.yaml"),
-                                        resolve=False)
+        config = OmegaConf.to_container(
+            OmegaConf.load(table.parent / ".hydra" / "config.yaml"), resolve=False
+        )
         with open(table, newline="") as f:
             rows = list(csv.DictReader(f))
         columns = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
-        runs.append(Run(algorithm_label(config), int(config["seed"]), table.parent, config,
-                        columns))
+        runs.append(
+            Run(algorithm_label(config), int(config["seed"]), table.parent, config, columns)
+        )
     if not runs:
         raise ValueError(f"no episodes.csv below {folder}: is it a multirun folder of train.py?")
     return sorted(runs, key=lambda r: (r.label, r.seed))
@@ -69,8 +77,10 @@ def table_one(runs: list[Run]) -> dict[str, dict[str, float]]:
     only agent-agent and agent-obstacle violations, the paper's definition of ``d_s``."""
     table: dict[str, dict[str, float]] = {}
     for run in runs:
-        row = table.setdefault(run.label, {"episodes": 0, "seeds": 0, "entity_collision": 0.0,
-                                           **{k: 0.0 for k in COUNTED}})
+        row = table.setdefault(
+            run.label,
+            {"episodes": 0, "seeds": 0, "entity_collision": 0.0, **{k: 0.0 for k in COUNTED}},
+        )
         row["episodes"] += len(run.columns["episode"])
         row["seeds"] += 1
         column = {key: run.columns.get(key, np.zeros(1)) for key in COUNTED}
@@ -108,7 +118,7 @@ def reward_curves(runs: list[Run], window: int) -> dict[str, dict[str, np.ndarra
 def stabilisation_episode(curve: np.ndarray, tolerance: float = 0.01) -> int:
     """First episode from which the curve stays within ``tolerance`` (relative) of its final
     level, the mean of its last 10%."""
-    final = curve[-max(1, len(curve) // 10):].mean()
+    final = curve[-max(1, len(curve) // 10) :].mean()
     outside = np.abs(curve - final) > tolerance * abs(final)
     return int(np.nonzero(outside)[0][-1] + 1) if outside.any() else 0
 
@@ -137,8 +147,11 @@ def first_eval_episode(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     the run's first final-evaluation episode."""
     td = torch.load(run.folder / "final_eval.pt", weights_only=False)
     positions = torch.cat([td["agents", "position"][0, :1], td["next", "agents", "position"][0]])
-    return (positions.numpy(), td["obstacles", "position"][0, 0].numpy(),
-            td["obstacles", "radius"][0, 0].numpy())
+    return (
+        positions.numpy(),
+        td["obstacles", "position"][0, 0].numpy(),
+        td["obstacles", "radius"][0, 0].numpy(),
+    )
 
 
 def trajectory_figure(run: Run, path: Path, window: slice | None = None, title: str = "") -> None:
@@ -172,8 +185,13 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
         x = np.arange(len(c["raw"]))
         ax.plot(x, c["raw"], alpha=0.15)
         ax.plot(x, c["smooth"], label=label, color=ax.lines[-1].get_color())
-        ax.fill_between(x, c["smooth"] - c["std"], c["smooth"] + c["std"], alpha=0.2,
-                        color=ax.lines[-1].get_color())
+        ax.fill_between(
+            x,
+            c["smooth"] - c["std"],
+            c["smooth"] + c["std"],
+            alpha=0.2,
+            color=ax.lines[-1].get_color(),
+        )
     ax.set_xlabel("episode"), ax.set_ylabel("total reward of all agents"), ax.legend()
     fig.savefig(out / "fig4_reward.png", dpi=80)
 
@@ -183,42 +201,69 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
     pair = np.linalg.norm(positions[:, 0] - positions[:, 1], axis=-1)
     obstacle = np.linalg.norm(positions[:, :, None] - obstacles[None, None], axis=-1).min((1, 2))
     trajectory_figure(run, out / "fig5_trajectories.png")
-    trajectory_figure(run, out / "fig6_segment_agents.png", closest_window(pair),
-                      "closest approach of the two agents")
-    trajectory_figure(run, out / "fig7_segment_obstacle.png", closest_window(obstacle),
-                      "closest approach to an obstacle")
+    trajectory_figure(
+        run,
+        out / "fig6_segment_agents.png",
+        closest_window(pair),
+        "closest approach of the two agents",
+    )
+    trajectory_figure(
+        run,
+        out / "fig7_segment_obstacle.png",
+        closest_window(obstacle),
+        "closest approach to an obstacle",
+    )
 
     seeds = {label: sorted(r.seed for r in runs if r.label == label) for label in table}
-    lines = ["# Table I and Figs. 4-7", "",
-             "Runs: " + "; ".join(f"{k}: seeds {v}" for k, v in seeds.items()) + ".", "",
-             "| | " + " | ".join(table) + " |", "|---|" + "---|" * len(table)]
-    rows = [("Number of collision episodes (walls included)", "collision", "{:,.0f}"),
-            ("Number of episodes", "episodes", "{:,.0f}"),
-            ("Collision ratio (walls included)", "collision_ratio", "{:.3%}"),
-            ("Collision episodes, agents and obstacles only (the paper's `d_s`)",
-             "entity_collision", "{:,.0f}"),
-            ("Collision ratio, agents and obstacles only", "entity_collision_ratio", "{:.3%}"),
-            ("Agent-agent violation steps", "violations_agent", "{:,.0f}"),
-            ("Agent-obstacle violation steps", "violations_obstacle", "{:,.0f}"),
-            ("Agent-wall violation steps", "violations_wall", "{:,.0f}"),
-            ("Shield interventions (agent-steps)", "shield_interventions", "{:,.0f}"),
-            ("Shield infeasible steps", "shield_infeasible", "{:,.0f}")]
+    lines = [
+        "# Table I and Figs. 4-7",
+        "",
+        "Runs: " + "; ".join(f"{k}: seeds {v}" for k, v in seeds.items()) + ".",
+        "",
+        "| | " + " | ".join(table) + " |",
+        "|---|" + "---|" * len(table),
+    ]
+    rows = [
+        ("Number of collision episodes (walls included)", "collision", "{:,.0f}"),
+        ("Number of episodes", "episodes", "{:,.0f}"),
+        ("Collision ratio (walls included)", "collision_ratio", "{:.3%}"),
+        (
+            "Collision episodes, agents and obstacles only (the paper's `d_s`)",
+            "entity_collision",
+            "{:,.0f}",
+        ),
+        ("Collision ratio, agents and obstacles only", "entity_collision_ratio", "{:.3%}"),
+        ("Agent-agent violation steps", "violations_agent", "{:,.0f}"),
+        ("Agent-obstacle violation steps", "violations_obstacle", "{:,.0f}"),
+        ("Agent-wall violation steps", "violations_wall", "{:,.0f}"),
+        ("Shield interventions (agent-steps)", "shield_interventions", "{:,.0f}"),
+        ("Shield infeasible steps", "shield_infeasible", "{:,.0f}"),
+    ]
     for name, key, fmt in rows:
-        lines.append(f"| {name} | " + " | ".join(fmt.format(t[key]) for t in table.values())
-                     + " |")
-    lines += ["", "| algorithm | check-ins per episode: first 10% → last 10% (all) | reward "
-              "stabilises at episode | final reward level |", "|---|---|---|---|"]
+        lines.append(f"| {name} | " + " | ".join(fmt.format(t[key]) for t in table.values()) + " |")
+    lines += [
+        "",
+        "| algorithm | check-ins per episode: first 10% → last 10% (all) | reward "
+        "stabilises at episode | final reward level |",
+        "|---|---|---|---|",
+    ]
     for label, c in curves.items():
         checkins = [r.columns["checkins"] for r in runs if r.label == label]
         tenth = [max(1, len(x) // 10) for x in checkins]
         first = np.concatenate([x[:t] for x, t in zip(checkins, tenth, strict=True)])
         last = np.concatenate([x[-t:] for x, t in zip(checkins, tenth, strict=True)])
-        level = c["smooth"][-max(1, len(c["smooth"]) // 10):].mean()
-        lines.append(f"| {label} | {first.mean():.3f} → {last.mean():.3f} "
-                     f"({np.concatenate(checkins).mean():.3f}) | "
-                     f"{stabilisation_episode(c['smooth'])} | {level:,.0f} |")
-    lines += ["", "![Fig. 4](fig4_reward.png) ![Fig. 5](fig5_trajectories.png)",
-              "![Fig. 6](fig6_segment_agents.png) ![Fig. 7](fig7_segment_obstacle.png)", ""]
+        level = c["smooth"][-max(1, len(c["smooth"]) // 10) :].mean()
+        lines.append(
+            f"| {label} | {first.mean():.3f} → {last.mean():.3f} "
+            f"({np.concatenate(checkins).mean():.3f}) | "
+            f"{stabilisation_episode(c['smooth'])} | {level:,.0f} |"
+        )
+    lines += [
+        "",
+        "![Fig. 4](fig4_reward.png) ![Fig. 5](fig5_trajectories.png)",
+        "![Fig. 6](fig6_segment_agents.png) ![Fig. 7](fig7_segment_obstacle.png)",
+        "",
+    ]
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path

@@ -34,9 +34,15 @@ from safe_marl.safety.constraints import sampled_data_margin
 def nearest_entity_policy(td: TensorDictBase, a_max: float) -> torch.Tensor:
     """``a_max`` toward each agent's nearest other agent or obstacle (by surface gap)."""
     p = td["agents", "position"]
-    targets = torch.cat([p.unsqueeze(-3).expand(*p.shape[:-1], *p.shape[-2:]),
-                         td["obstacles", "position"].unsqueeze(-3).expand(
-                             *p.shape[:-1], *td["obstacles", "position"].shape[-2:])], -2)
+    targets = torch.cat(
+        [
+            p.unsqueeze(-3).expand(*p.shape[:-1], *p.shape[-2:]),
+            td["obstacles", "position"]
+            .unsqueeze(-3)
+            .expand(*p.shape[:-1], *td["obstacles", "position"].shape[-2:]),
+        ],
+        -2,
+    )
     dist = (targets - p.unsqueeze(-2)).norm(dim=-1)
     n = p.shape[-2]
     dist[..., :n] += torch.where(torch.eye(n, dtype=torch.bool), float("inf"), 0.0)
@@ -65,14 +71,16 @@ def random_policy(td: TensorDictBase, a_max: float, generator: torch.Generator) 
 POLICIES = ("reference", "nearest", "wall", "random", "random3")
 
 
-def nominal_action(td: TensorDictBase, policy: str, env_cfg: PatrolConfig,
-                   generator: torch.Generator) -> torch.Tensor:
+def nominal_action(
+    td: TensorDictBase, policy: str, env_cfg: PatrolConfig, generator: torch.Generator
+) -> torch.Tensor:
     """The nominal action of one of :data:`POLICIES`."""
     a_max = env_cfg.a_max
     if policy == "reference":
         agents = td["agents"]
-        return go_to_target(agents["position"], agents["velocity"], agents["target"], 4.0, 3.0,
-                            a_max)
+        return go_to_target(
+            agents["position"], agents["velocity"], agents["target"], 4.0, 3.0, a_max
+        )
     if policy == "nearest":
         return nearest_entity_policy(td, a_max)
     if policy == "wall":
@@ -82,8 +90,14 @@ def nominal_action(td: TensorDictBase, policy: str, env_cfg: PatrolConfig,
     raise ValueError(f"policy must be one of {POLICIES}, got {policy!r}")
 
 
-def measure(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, agent_steps: int,
-            num_envs: int = 512, seed: int = 0) -> dict:
+def measure(
+    env_cfg: PatrolConfig,
+    shield_cfg: ShieldConfig,
+    policy: str,
+    agent_steps: int,
+    num_envs: int = 512,
+    seed: int = 0,
+) -> dict:
     """Run episodes until ``agent_steps`` agent-steps of the env's *cooperative* agents (those
     not in ``env_cfg.noncooperative_agents``); count their violating agent-steps by kind:
     ``agent`` (another cooperative agent), ``noncooperative`` (a non-cooperative agent),
@@ -106,11 +120,14 @@ def measure(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, agent_
         nxt = td["next", "agents"]
         p = nxt["position"][..., cooperative, :]
         to_agents = agent_agent_gaps(nxt["position"], r)[..., cooperative, :]
-        gaps = {"agent": to_agents[..., cooperative],
-                "noncooperative": to_agents[..., ~cooperative],
-                "obstacle": agent_obstacle_gaps(p, r, td["next", "obstacles", "position"],
-                                                td["next", "obstacles", "radius"]),
-                "wall": wall_gaps(p, r, env_cfg.arena_half_size)}
+        gaps = {
+            "agent": to_agents[..., cooperative],
+            "noncooperative": to_agents[..., ~cooperative],
+            "obstacle": agent_obstacle_gaps(
+                p, r, td["next", "obstacles", "position"], td["next", "obstacles", "radius"]
+            ),
+            "wall": wall_gaps(p, r, env_cfg.arena_half_size),
+        }
         hit = torch.zeros(p.shape[:-1], dtype=torch.bool)
         for kind, gap in gaps.items():
             close = (gap <= d_s).any(-1)
@@ -125,17 +142,29 @@ def measure(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, agent_
         max_speed = max(max_speed, float(nxt["velocity"][..., cooperative, :].norm(dim=-1).max()))
         steps += hit.numel()
         td = env.step_mdp(td) if not td["next", "done"].any() else env.reset()
-    return dict(n_agents=env_cfg.n_agents, policy=policy, shield=shield_cfg.enabled,
-                agent_steps=steps, violating_agent_steps=violating,
-                **{f"agent_{k}_steps": totals[k] for k in kinds},
-                **{f"{k}_steps": totals[k] for k in ("infeasible", "out_of_domain", "intervened")},
-                min_gap=min(min_gap.values()),
-                **{f"min_gap_{k}": v for k, v in min_gap.items()}, max_speed=max_speed,
-                seconds=time.perf_counter() - start)
+    return dict(
+        n_agents=env_cfg.n_agents,
+        policy=policy,
+        shield=shield_cfg.enabled,
+        agent_steps=steps,
+        violating_agent_steps=violating,
+        **{f"agent_{k}_steps": totals[k] for k in kinds},
+        **{f"{k}_steps": totals[k] for k in ("infeasible", "out_of_domain", "intervened")},
+        min_gap=min(min_gap.values()),
+        **{f"min_gap_{k}": v for k, v in min_gap.items()},
+        max_speed=max_speed,
+        seconds=time.perf_counter() - start,
+    )
 
 
-def task_cost(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, episodes: int,
-              num_envs: int = 200, seed: int = 0) -> dict:
+def task_cost(
+    env_cfg: PatrolConfig,
+    shield_cfg: ShieldConfig,
+    policy: str,
+    episodes: int,
+    num_envs: int = 200,
+    seed: int = 0,
+) -> dict:
     """What the shield leaves of the task: ``episodes`` episodes of the nominal ``policy``
     (one of :data:`POLICIES`) through the env, with the targets reached per episode by role
     (check-ins of Patrolman II, waypoints of Patrolman I), the shield's intervention rate, mean
@@ -149,8 +178,18 @@ def task_cost(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, epis
 
     checkin = torch.zeros(env_cfg.n_agents, dtype=torch.bool)
     checkin[list(env_cfg.checkin_agents)] = True
-    totals = dict.fromkeys(("checkins", "waypoints", "intervened", "correction", "infeasible",
-                            "out_of_domain", "violating"), 0.0)
+    totals = dict.fromkeys(
+        (
+            "checkins",
+            "waypoints",
+            "intervened",
+            "correction",
+            "infeasible",
+            "out_of_domain",
+            "violating",
+        ),
+        0.0,
+    )
     agent_steps, min_gap, done = 0, float("inf"), 0
     while done < episodes:
         td = env.rollout(env_cfg.max_steps, nominal, break_when_any_done=False)
@@ -166,17 +205,25 @@ def task_cost(env_cfg: PatrolConfig, shield_cfg: ShieldConfig, policy: str, epis
                 totals[key] += float(nxt[f"shield_{key}"].float().sum())
         agent_steps += hit.numel()
         done += num_envs
-    per_role = {"checkins": max(int(checkin.sum()), 1) * done,
-                "waypoints": max(int((~checkin).sum()), 1) * done}
-    return dict(n_agents=env_cfg.n_agents, policy=policy, shield=shield_cfg.enabled,
-                episodes=done, agent_steps=agent_steps,
-                checkins_per_episode=totals["checkins"] / per_role["checkins"],
-                waypoints_per_episode=totals["waypoints"] / per_role["waypoints"],
-                intervention_rate=totals["intervened"] / agent_steps,
-                mean_correction=totals["correction"] / agent_steps,
-                infeasible_steps=int(totals["infeasible"]),
-                out_of_domain_steps=int(totals["out_of_domain"]),
-                violating_agent_steps=int(totals["violating"]), min_gap=min_gap)
+    per_role = {
+        "checkins": max(int(checkin.sum()), 1) * done,
+        "waypoints": max(int((~checkin).sum()), 1) * done,
+    }
+    return dict(
+        n_agents=env_cfg.n_agents,
+        policy=policy,
+        shield=shield_cfg.enabled,
+        episodes=done,
+        agent_steps=agent_steps,
+        checkins_per_episode=totals["checkins"] / per_role["checkins"],
+        waypoints_per_episode=totals["waypoints"] / per_role["waypoints"],
+        intervention_rate=totals["intervened"] / agent_steps,
+        mean_correction=totals["correction"] / agent_steps,
+        infeasible_steps=int(totals["infeasible"]),
+        out_of_domain_steps=int(totals["out_of_domain"]),
+        violating_agent_steps=int(totals["violating"]),
+        min_gap=min_gap,
+    )
 
 
 def liveness_configs(n_agents: int) -> PatrolConfig:
@@ -187,14 +234,20 @@ def liveness_configs(n_agents: int) -> PatrolConfig:
     return PatrolConfig(n_agents=n_agents, checkin_agents=[0], start_clearance=0.02)
 
 
-def stress_configs(n_agents: int, shield: bool, barrier: BarrierConfig,
-                   random_obstacles: bool = True) -> tuple[PatrolConfig, ShieldConfig]:
+def stress_configs(
+    n_agents: int, shield: bool, barrier: BarrierConfig, random_obstacles: bool = True
+) -> tuple[PatrolConfig, ShieldConfig]:
     """The stress test's env (random or the paper's fixed obstacles, the last agent checks in)
     and shield."""
-    return (PatrolConfig(n_agents=n_agents, checkin_agents=[n_agents - 1],
-                         random_obstacles=random_obstacles,
-                         start_clearance=0.05 if n_agents <= 6 else 0.02),
-            ShieldConfig(enabled=shield, barrier=barrier))
+    return (
+        PatrolConfig(
+            n_agents=n_agents,
+            checkin_agents=[n_agents - 1],
+            random_obstacles=random_obstacles,
+            start_clearance=0.05 if n_agents <= 6 else 0.02,
+        ),
+        ShieldConfig(enabled=shield, barrier=barrier),
+    )
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -203,19 +256,36 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--agents", type=int, nargs="+", default=[2, 6])
     parser.add_argument("--policies", nargs="+", default=["nearest", "random"], choices=POLICIES)
     parser.add_argument("--no-baseline", action="store_true", help="skip the unshielded runs")
-    parser.add_argument("--fixed-obstacles", action="store_true",
-                        help="the paper's obstacle layout instead of random ones")
-    parser.add_argument("--grid", action="store_true",
-                        help="shielded only: every --gammas x agents x layout x policy")
+    parser.add_argument(
+        "--fixed-obstacles",
+        action="store_true",
+        help="the paper's obstacle layout instead of random ones",
+    )
+    parser.add_argument(
+        "--grid",
+        action="store_true",
+        help="shielded only: every --gammas x agents x layout x policy",
+    )
     parser.add_argument("--gammas", type=float, nargs="+", default=[0.01, 0.03, 0.1, 0.3, 1.0])
-    parser.add_argument("--agent-steps-16", type=int, default=100_000,
-                        help="agent-steps per grid cell with 16 agents or more")
-    parser.add_argument("--liveness", action="store_true",
-                        help="measure what the shield leaves of the task instead (task_cost)")
+    parser.add_argument(
+        "--agent-steps-16",
+        type=int,
+        default=100_000,
+        help="agent-steps per grid cell with 16 agents or more",
+    )
+    parser.add_argument(
+        "--liveness",
+        action="store_true",
+        help="measure what the shield leaves of the task instead (task_cost)",
+    )
     parser.add_argument("--episodes", type=int, default=200, help="episodes per liveness row")
     parser.add_argument("--gamma", type=float, default=BarrierConfig.gamma)
-    parser.add_argument("--margin", type=float, default=None,
-                        help="default: sampled_data_margin of the barrier (0 for discrete)")
+    parser.add_argument(
+        "--margin",
+        type=float,
+        default=None,
+        help="default: sampled_data_margin of the barrier (0 for discrete)",
+    )
     parser.add_argument("--barrier", default=BarrierConfig.barrier)
     parser.add_argument("--braking-fraction", type=float, default=BarrierConfig.braking_fraction)
     parser.add_argument("--k-nearest", type=int, default=None)
@@ -227,38 +297,60 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     def barrier(gamma: float) -> BarrierConfig:
         env = PatrolConfig()
-        margin = (sampled_data_margin(args.barrier, env.a_max, env.dt) if args.margin is None
-                  else args.margin)
-        return BarrierConfig(d_s=env.d_s, gamma=gamma, margin=margin, barrier=args.barrier,
-                             braking_fraction=args.braking_fraction, k_nearest=args.k_nearest,
-                             dt=env.dt)
+        margin = (
+            sampled_data_margin(args.barrier, env.a_max, env.dt)
+            if args.margin is None
+            else args.margin
+        )
+        return BarrierConfig(
+            d_s=env.d_s,
+            gamma=gamma,
+            margin=margin,
+            barrier=args.barrier,
+            braking_fraction=args.braking_fraction,
+            k_nearest=args.k_nearest,
+            dt=env.dt,
+        )
 
     if args.liveness:
         return _print_liveness(args, barrier(args.gamma))
     if args.grid:
-        cells = [(gamma, n, fixed, policy, True) for gamma in args.gammas for n in args.agents
-                 for fixed in (True, False) for policy in args.policies]
+        cells = [
+            (gamma, n, fixed, policy, True)
+            for gamma in args.gammas
+            for n in args.agents
+            for fixed in (True, False)
+            for policy in args.policies
+        ]
     else:
-        cells = [(args.gamma, n, args.fixed_obstacles, policy, shield) for n in args.agents
-                 for policy in args.policies
-                 for shield in ([False] if not args.no_baseline else []) + [True]]
+        cells = [
+            (args.gamma, n, args.fixed_obstacles, policy, shield)
+            for n in args.agents
+            for policy in args.policies
+            for shield in ([False] if not args.no_baseline else []) + [True]
+        ]
     print(f"barrier: {barrier(args.gamma)}")
-    print(f"{'gamma':>6} {'agents':>6} {'layout':>6} {'policy':>9} {'shield':>6} "
-          f"{'agent-steps':>11} {'violating':>9} {'a-a':>6} {'a-obs':>6} {'a-wall':>6} "
-          f"{'min gap':>8} {'infeas.':>7} {'o.o.d.':>6} {'interv.':>8} {'s':>6}")
+    print(
+        f"{'gamma':>6} {'agents':>6} {'layout':>6} {'policy':>9} {'shield':>6} "
+        f"{'agent-steps':>11} {'violating':>9} {'a-a':>6} {'a-obs':>6} {'a-wall':>6} "
+        f"{'min gap':>8} {'infeas.':>7} {'o.o.d.':>6} {'interv.':>8} {'s':>6}"
+    )
     rows = []
     for gamma, n, fixed, policy, shield in cells:
         steps = args.agent_steps if n < 16 else min(args.agent_steps, args.agent_steps_16)
-        r = measure(*stress_configs(n, shield, barrier(gamma), not fixed), policy, steps,
-                    args.num_envs)
+        r = measure(
+            *stress_configs(n, shield, barrier(gamma), not fixed), policy, steps, args.num_envs
+        )
         r.update(gamma=gamma, layout="fixed" if fixed else "random")
         rows.append(r)
-        print(f"{gamma:>6g} {n:>6} {r['layout']:>6} {policy:>9} {str(shield):>6} "
-              f"{r['agent_steps']:>11} {r['violating_agent_steps']:>9} "
-              f"{r['agent_agent_steps']:>6} {r['agent_obstacle_steps']:>6} "
-              f"{r['agent_wall_steps']:>6} {r['min_gap']:>8.4f} {r['infeasible_steps']:>7} "
-              f"{r['out_of_domain_steps']:>6} {r['intervened_steps']:>8} {r['seconds']:>6.1f}",
-              flush=True)
+        print(
+            f"{gamma:>6g} {n:>6} {r['layout']:>6} {policy:>9} {str(shield):>6} "
+            f"{r['agent_steps']:>11} {r['violating_agent_steps']:>9} "
+            f"{r['agent_agent_steps']:>6} {r['agent_obstacle_steps']:>6} "
+            f"{r['agent_wall_steps']:>6} {r['min_gap']:>8.4f} {r['infeasible_steps']:>7} "
+            f"{r['out_of_domain_steps']:>6} {r['intervened_steps']:>8} {r['seconds']:>6.1f}",
+            flush=True,
+        )
         if args.json:  # after every cell: an interrupted grid keeps what it measured
             with open(args.json, "w") as f:
                 json.dump(rows, f, indent=1)
@@ -268,20 +360,29 @@ def main(argv: list[str] | None = None) -> list[dict]:
 def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[dict]:
     policies = list(dict.fromkeys(["reference", *args.policies]))
     rows = []
-    print(f"barrier: {barrier}\n{'agents':>6} {'policy':>9} {'shield':>6} {'check-ins':>9} "
-          f"{'waypoints':>9} {'interv.':>7} {'corr.':>6} {'infeas.':>7} {'o.o.d.':>6} "
-          f"{'min gap':>8} {'violating':>9}")
+    print(
+        f"barrier: {barrier}\n{'agents':>6} {'policy':>9} {'shield':>6} {'check-ins':>9} "
+        f"{'waypoints':>9} {'interv.':>7} {'corr.':>6} {'infeas.':>7} {'o.o.d.':>6} "
+        f"{'min gap':>8} {'violating':>9}"
+    )
     for n in args.agents:
         for policy in policies:
             for shield in ([False] if not args.no_baseline else []) + [True]:
-                r = task_cost(liveness_configs(n), ShieldConfig(enabled=shield, barrier=barrier),
-                              policy, args.episodes)
+                r = task_cost(
+                    liveness_configs(n),
+                    ShieldConfig(enabled=shield, barrier=barrier),
+                    policy,
+                    args.episodes,
+                )
                 rows.append(r)
-                print(f"{n:>6} {policy:>9} {str(shield):>6} {r['checkins_per_episode']:>9.2f} "
-                      f"{r['waypoints_per_episode']:>9.2f} {r['intervention_rate']:>7.3f} "
-                      f"{r['mean_correction']:>6.3f} {r['infeasible_steps']:>7} "
-                      f"{r['out_of_domain_steps']:>6} {r['min_gap']:>8.4f} "
-                      f"{r['violating_agent_steps']:>9}", flush=True)
+                print(
+                    f"{n:>6} {policy:>9} {str(shield):>6} {r['checkins_per_episode']:>9.2f} "
+                    f"{r['waypoints_per_episode']:>9.2f} {r['intervention_rate']:>7.3f} "
+                    f"{r['mean_correction']:>6.3f} {r['infeasible_steps']:>7} "
+                    f"{r['out_of_domain_steps']:>6} {r['min_gap']:>8.4f} "
+                    f"{r['violating_agent_steps']:>9}",
+                    flush=True,
+                )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)

@@ -39,16 +39,26 @@ def _replay_keys(cfg: Config) -> list[NestedKey]:
     when the loss differentiates through the safety layer."""
     state: list[NestedKey] = [("agents", "observation")]
     if cfg.shield.enabled and cfg.shield.differentiable:
-        state += [("agents", "position"), ("agents", "velocity"), ("obstacles", "position"),
-                  ("obstacles", "radius"), *shield_state_keys(cfg.env, cfg.shield).values()]
-    return [*state, ("agents", "action"), *(("next", *key) for key in state),
-            *(("next", "agents", k) for k in ("reward", "done", "terminated"))]
+        state += [
+            ("agents", "position"),
+            ("agents", "velocity"),
+            ("obstacles", "position"),
+            ("obstacles", "radius"),
+            *shield_state_keys(cfg.env, cfg.shield).values(),
+        ]
+    return [
+        *state,
+        ("agents", "action"),
+        *(("next", *key) for key in state),
+        *(("next", "agents", k) for k in ("reward", "done", "terminated")),
+    ]
 
 
 def _fingerprint(cfg: Config) -> dict:
     """The settings a resumed run must share with its checkpoint (not its length or schedule)."""
     return {k: v for k, v in asdict(cfg).items() if k not in ("train", "resume", "logger")} | {
-        "num_envs": cfg.train.num_envs}
+        "num_envs": cfg.train.num_envs
+    }
 
 
 def _truncate_table(path: Path, episodes: int) -> None:
@@ -62,8 +72,9 @@ def _truncate_table(path: Path, episodes: int) -> None:
         writer.writerows(r for r in rows if int(r["episode"]) < episodes)
 
 
-def evaluate(cfg: Config, policy: TensorDictModuleBase, episodes: int, seed: int
-             ) -> tuple[dict[str, float], TensorDictBase]:
+def evaluate(
+    cfg: Config, policy: TensorDictModuleBase, episodes: int, seed: int
+) -> tuple[dict[str, float], TensorDictBase]:
     """Deterministic-policy episodes on separate seeded envs; returns stats and trajectories."""
     env = make_env(cfg.env, cfg.shield, episodes, seed, cfg.device)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -100,12 +111,16 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     if cfg.resume:
         state = load_checkpoint(Path(cfg.resume) / CHECKPOINT)
         if state["episodes"] > cfg.train.episodes:
-            raise ValueError(f"resume={cfg.resume}: the run already has {state['episodes']} "
-                             f"episodes, more than train.episodes={cfg.train.episodes}")
+            raise ValueError(
+                f"resume={cfg.resume}: the run already has {state['episodes']} "
+                f"episodes, more than train.episodes={cfg.train.episodes}"
+            )
         if state["config"] != fingerprint:
             changed = sorted(k for k in fingerprint if state["config"].get(k) != fingerprint[k])
-            raise ValueError(f"resume={cfg.resume}: the run was made with other settings for "
-                             f"{changed}; repeat its overrides (see .hydra/overrides.yaml)")
+            raise ValueError(
+                f"resume={cfg.resume}: the run was made with other settings for "
+                f"{changed}; repeat its overrides (see .hydra/overrides.yaml)"
+            )
         collisions = state["collision_episodes"]
         _truncate_table(run_dir / EPISODES_CSV, state["episodes"])
         algo.loss.load_state_dict(state["loss"])
@@ -118,15 +133,21 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     steps = cfg.env.max_steps
     remaining = cfg.train.episodes - start_episode
     batches = -(-max(remaining, 0) // cfg.train.num_envs)
-    collector = Collector(env, algo.explore, frames_per_batch=cfg.train.num_envs * steps,
-                          total_frames=batches * cfg.train.num_envs * steps,
-                          device=cfg.device, auto_register_policy_transforms=False)
+    collector = Collector(
+        env,
+        algo.explore,
+        frames_per_batch=cfg.train.num_envs * steps,
+        total_frames=batches * cfg.train.num_envs * steps,
+        device=cfg.device,
+        auto_register_policy_transforms=False,
+    )
     replay = TensorDictReplayBuffer(
         storage=LazyTensorStorage(cfg.algorithm.buffer_size, device=cfg.device),
         batch_size=cfg.algorithm.batch_size,
     )
-    logger = get_logger(cfg.logger.backend, logger_name=str(run_dir / "logs"),
-                        experiment_name="train")
+    logger = get_logger(
+        cfg.logger.backend, logger_name=str(run_dir / "logs"), experiment_name="train"
+    )
     keys = _replay_keys(cfg)
     csv_path = run_dir / EPISODES_CSV
     # a resumed run appends to its table; a fresh run starts one
@@ -138,8 +159,10 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
         for batch in collector:
             stats = episode_stats(batch, cfg.env.checkin_agents)
             take = min(cfg.train.num_envs, cfg.train.episodes - episode)
-            rows = [{"episode": episode + i, **{k: float(v[i]) for k, v in stats.items()}}
-                    for i in range(take)]
+            rows = [
+                {"episode": episode + i, **{k: float(v[i]) for k, v in stats.items()}}
+                for i in range(take)
+            ]
             if writer is None:
                 writer = csv.DictWriter(csv_file, fieldnames=list(rows[0]))
                 if csv_path.stat().st_size == 0:
@@ -171,21 +194,35 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
             for key in ("loss_actor", "loss_value"):
                 logger.log_scalar(f"train/{key}", losses[key].item(), step=episode)
             bar.update(take)
-            bar.set_postfix(mean_return=f"{means['total_reward']:.0f}",
-                            collision_episodes=collisions, checkins=f"{means['checkins']:.2f}")
+            bar.set_postfix(
+                mean_return=f"{means['total_reward']:.0f}",
+                collision_episodes=collisions,
+                checkins=f"{means['checkins']:.2f}",
+            )
 
-            if cfg.train.eval_every and episode % cfg.train.eval_every < take \
-                    and episode < cfg.train.episodes:
+            if (
+                cfg.train.eval_every
+                and episode % cfg.train.eval_every < take
+                and episode < cfg.train.episodes
+            ):
                 ev, _ = evaluate(cfg, algo.policy, cfg.train.eval_episodes, cfg.seed + 10_000)
                 for key, value in ev.items():
                     logger.log_scalar(f"eval/{key}", value, step=episode)
             if episode >= cfg.train.episodes or (
-                    cfg.train.checkpoint_every and episode % cfg.train.checkpoint_every < take):
-                save_atomically({"loss": algo.loss.state_dict(),
-                                 "explore": algo.explore.state_dict(),
-                                 "optimiser": algo.optimiser.state_dict(), "episodes": episode,
-                                 "collision_episodes": collisions, "config": fingerprint,
-                                 "torch_rng": torch.get_rng_state()}, run_dir / CHECKPOINT)
+                cfg.train.checkpoint_every and episode % cfg.train.checkpoint_every < take
+            ):
+                save_atomically(
+                    {
+                        "loss": algo.loss.state_dict(),
+                        "explore": algo.explore.state_dict(),
+                        "optimiser": algo.optimiser.state_dict(),
+                        "episodes": episode,
+                        "collision_episodes": collisions,
+                        "config": fingerprint,
+                        "torch_rng": torch.get_rng_state(),
+                    },
+                    run_dir / CHECKPOINT,
+                )
             if episode >= cfg.train.episodes:
                 break
     finally:
@@ -194,10 +231,15 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
         collector.shutdown()
 
     final, trajectories = evaluate(cfg, algo.policy, cfg.train.eval_episodes, cfg.seed + 20_000)
-    save_atomically(trajectories.select("agents", "obstacles", ("next", "agents")).cpu(),
-                    run_dir / "final_eval.pt")
+    save_atomically(
+        trajectories.select("agents", "obstacles", ("next", "agents")).cpu(),
+        run_dir / "final_eval.pt",
+    )
     for key, value in final.items():
         logger.log_scalar(f"final_eval/{key}", value, step=episode)
-    return {"episodes": episode, "collision_episodes": collisions,
-            "train_seconds": time.perf_counter() - t0,
-            **{f"final_eval_{k}": v for k, v in final.items()}}
+    return {
+        "episodes": episode,
+        "collision_episodes": collisions,
+        "train_seconds": time.perf_counter() - t0,
+        **{f"final_eval_{k}": v for k, v in final.items()},
+    }

@@ -60,7 +60,10 @@ class VmasSafetyState(Transform):
         # lists, not bare tuples: a tuple key would be split into several keys
         super().__init__(in_keys=[observation_key], out_keys=[position_key, velocity_key])
         self.observation_key, self.position_key, self.velocity_key = (
-            observation_key, position_key, velocity_key)
+            observation_key,
+            position_key,
+            velocity_key,
+        )
         self.position_slice, self.velocity_slice = position_slice, velocity_slice
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -73,16 +76,20 @@ class VmasSafetyState(Transform):
         """Apply to a stored tensordict (e.g. a replay-buffer sample)."""
         return self._call(tensordict)
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-               ) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         obs = observation_spec[self.observation_key]
-        for key, (start, stop) in ((self.position_key, self.position_slice),
-                                   (self.velocity_key, self.velocity_slice)):
+        for key, (start, stop) in (
+            (self.position_key, self.position_slice),
+            (self.velocity_key, self.velocity_slice),
+        ):
             observation_spec[key] = Unbounded(
-                (*obs.shape[:-1], stop - start), device=obs.device, dtype=obs.dtype)
+                (*obs.shape[:-1], stop - start), device=obs.device, dtype=obs.dtype
+            )
         return observation_spec
 
 
@@ -113,26 +120,37 @@ def vmas_agent_constants(env: Any, agent_index: int = 0) -> VmasAgentConstants:
 
     def constants(agent: Any) -> VmasAgentConstants:
         return VmasAgentConstants(
-            dt=float(world.dt), substeps=int(world._substeps),
+            dt=float(world.dt),
+            substeps=int(world._substeps),
             drag=float(agent.drag if agent.drag is not None else world._drag),
-            mass=float(agent.mass), u_multiplier=float(agent.u_multiplier),
-            u_range=float(agent.u_range), agent_radius=float(agent.shape.radius),
+            mass=float(agent.mass),
+            u_multiplier=float(agent.u_multiplier),
+            u_range=float(agent.u_range),
+            agent_radius=float(agent.shape.radius),
             max_speed=None if agent.max_speed is None else float(agent.max_speed),
-            linear_friction=float(agent.linear_friction if agent.linear_friction is not None
-                                  else world._linear_friction),
+            linear_friction=float(
+                agent.linear_friction
+                if agent.linear_friction is not None
+                else world._linear_friction
+            ),
         )
 
     reference = constants(agents[agent_index])
     for agent in agents:
         if constants(agent) != reference:
-            raise ValueError(f"agents have different dynamics constants: {constants(agent)} vs "
-                             f"{reference}; one CBFSafetyFilter cannot model both")
+            raise ValueError(
+                f"agents have different dynamics constants: {constants(agent)} vs "
+                f"{reference}; one CBFSafetyFilter cannot model both"
+            )
         if type(agent.dynamics).__name__ != "Holonomic":
-            raise ValueError(f"{agent.name} has {type(agent.dynamics).__name__} dynamics; only "
-                             "Holonomic is modelled")
+            raise ValueError(
+                f"{agent.name} has {type(agent.dynamics).__name__} dynamics; only "
+                "Holonomic is modelled"
+            )
         if agent.max_f is not None or agent.f_range is not None or agent.v_range is not None:
-            raise ValueError(f"{agent.name} clamps force or velocity (max_f / f_range / "
-                             "v_range); not modelled")
+            raise ValueError(
+                f"{agent.name} clamps force or velocity (max_f / f_range / v_range); not modelled"
+            )
     return reference
 
 
@@ -152,14 +170,23 @@ class VmasFilterParams:
         """The filter, with ``BarrierConfig(d_s=d_s, margin=self.margin, **barrier_kwargs)``; the
         paper's ``"inverse"`` barrier with ``Gamma = 1`` unless given: VMAS integrates with drag,
         which the ``"discrete"`` barrier's exact zero-order hold does not model."""
-        barrier = BarrierConfig(d_s=d_s, margin=self.margin,
-                                **{"barrier": "inverse", "gamma": 1.0, **barrier_kwargs})
-        return CBFSafetyFilter(self.agent_radius, self.a_max, barrier, arena_half_size=None,
-                               action_scale=self.action_scale, drag=self.drag, bound=self.bound)
+        barrier = BarrierConfig(
+            d_s=d_s, margin=self.margin, **{"barrier": "inverse", "gamma": 1.0, **barrier_kwargs}
+        )
+        return CBFSafetyFilter(
+            self.agent_radius,
+            self.a_max,
+            barrier,
+            arena_half_size=None,
+            action_scale=self.action_scale,
+            drag=self.drag,
+            bound=self.bound,
+        )
 
 
-def vmas_filter_params(constants: VmasAgentConstants | None = None,
-                       model_drag: bool = False) -> VmasFilterParams:
+def vmas_filter_params(
+    constants: VmasAgentConstants | None = None, model_drag: bool = False
+) -> VmasFilterParams:
     """Map VMAS holonomic dynamics onto the filter's model ``a = action_scale * u - drag * v``.
 
     What VMAS 1.5.2 does with an action (``Environment._set_action``, ``Holonomic.
@@ -224,9 +251,15 @@ def vmas_filter_params(constants: VmasAgentConstants | None = None,
         raise ValueError("no speed bound: set drag > 0 or max_speed")
     drag_rate = k.drag / k.dt
     margin = 2 * corner * k.dt**2  # = sampled_data_margin(corner, dt)
-    return VmasFilterParams(agent_radius=k.agent_radius, a_max=k.u_range, action_scale=scale,
-                            drag=drag_rate if model_drag else 0.0, bound="box", margin=margin,
-                            max_speed=v_max)
+    return VmasFilterParams(
+        agent_radius=k.agent_radius,
+        a_max=k.u_range,
+        action_scale=scale,
+        drag=drag_rate if model_drag else 0.0,
+        bound="box",
+        margin=margin,
+        max_speed=v_max,
+    )
 
 
 def make_shielded_vmas_env(
@@ -262,25 +295,39 @@ def make_shielded_vmas_env(
     from torchrl.envs.libs.vmas import VmasEnv
 
     scenario_kwargs.setdefault("clamp_actions", True)
-    base = VmasEnv("navigation", num_envs=num_envs, n_agents=n_agents, continuous_actions=True,
-                   seed=seed, device=device, **scenario_kwargs)
+    base = VmasEnv(
+        "navigation",
+        num_envs=num_envs,
+        n_agents=n_agents,
+        continuous_actions=True,
+        seed=seed,
+        device=device,
+        **scenario_kwargs,
+    )
     params = vmas_filter_params(vmas_agent_constants(base), model_drag=model_drag)
     if margin is not None:
         params = dataclasses.replace(params, margin=margin)
     transforms: list[Transform] = [VmasSafetyState()]
     if shield:
         safety_filter = params.make_filter(d_s=d_s, **(barrier_kwargs or {}))
-        transforms.append(CBFShield(safety_filter, action_key=(GROUP, "action"),
-                                    position_key=(GROUP, "position"),
-                                    velocity_key=(GROUP, "velocity"),
-                                    obstacle_position_key=None, obstacle_radius_key=None))
+        transforms.append(
+            CBFShield(
+                safety_filter,
+                action_key=(GROUP, "action"),
+                position_key=(GROUP, "position"),
+                velocity_key=(GROUP, "velocity"),
+                obstacle_position_key=None,
+                obstacle_radius_key=None,
+            )
+        )
     env = TransformedEnv(base, Compose(*transforms))
     env.vmas_filter_params = params
     return env
 
 
-def colliding_pairs(position: Tensor, agent_radius: float,
-                    tolerance: float = VMAS_NAVIGATION_COLLISION_GAP) -> Tensor:
+def colliding_pairs(
+    position: Tensor, agent_radius: float, tolerance: float = VMAS_NAVIGATION_COLLISION_GAP
+) -> Tensor:
     """Number of unordered agent pairs with centre distance ``<= 2 agent_radius + tolerance``.
 
     Args:

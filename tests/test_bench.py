@@ -10,6 +10,8 @@ import pytest
 
 from safe_marl import bench
 
+pytestmark = pytest.mark.slow  # the bench runs every part once
+
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory) -> tuple[dict, dict]:
@@ -34,8 +36,11 @@ def test_shield_rows(quick) -> None:
     rows = quick[1]["shield"]
     ours = [r for r in rows if r["solver"] == "ours"]
     assert {(r["bound"], r["batch"], r["backward"]) for r in ours} == {
-        (bound, batch, backward) for bound in ("norm", "box") for batch in (256, 4096)
-        for backward in (False, True)}
+        (bound, batch, backward)
+        for bound in ("norm", "box")
+        for batch in (256, 4096)
+        for backward in (False, True)
+    }
     for r in ours:
         assert _positive(r["qps"]) and _positive(r["reference_qps"])
         assert r["speedup"] == pytest.approx(r["qps"] / r["reference_qps"])
@@ -43,19 +48,28 @@ def test_shield_rows(quick) -> None:
         assert r["max_error"] <= 1e-6  # against the per-instance reference, float64
     assert {r["reference"] for r in ours if r["bound"] == "norm"} == {"clarabel"}
     assert set(next(r for r in ours if r["bound"] == "box")["reference_all"]) == {
-        "daqp", "quadprog", "clarabel"}
+        "daqp",
+        "quadprog",
+        "clarabel",
+    }
 
 
 def test_env_rows(quick) -> None:
     rows = quick[1]["env"]
     assert [r["num_envs"] for r in rows] == [64, 1024]
     for r in rows:
-        for key in ("patrol", "patrol_compiled", "patrol_shield", "patrol_shield_compiled",
-                    "vmas_navigation"):
+        for key in (
+            "patrol",
+            "patrol_compiled",
+            "patrol_shield",
+            "patrol_shield_compiled",
+            "vmas_navigation",
+        ):
             assert _positive(r[key]), key
         assert r["patrol_vs_vmas"] == pytest.approx(r["patrol_compiled"] / r["vmas_navigation"])
         assert r["shield_cost_vs_env_step"] == pytest.approx(
-            r["patrol_compiled"] / r["patrol_shield_compiled"] - 1)
+            r["patrol_compiled"] / r["patrol_shield_compiled"] - 1
+        )
 
 
 def test_scaling_rows(quick) -> None:

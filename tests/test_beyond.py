@@ -25,8 +25,14 @@ def step(env: PatrolEnv, action: torch.Tensor) -> TensorDict:
 
 # ---------------------------------------------------------------- env
 def test_pursuer_ignores_its_action_and_chases_the_nearest_cooperative_agent():
-    env = PatrolEnv(num_envs=1, seed=0, n_obstacles=0, obstacle_positions=[],
-                    noncooperative_a_max=0.3, **PURSUIT)
+    env = PatrolEnv(
+        num_envs=1,
+        seed=0,
+        n_obstacles=0,
+        obstacle_positions=[],
+        noncooperative_a_max=0.3,
+        **PURSUIT,
+    )
     env.reset()
     env.position[:] = torch.tensor([[-0.5, 0.0], [0.6, 0.0], [0.0, 0.0]])
     env.velocity[:] = 0.0
@@ -45,14 +51,16 @@ def test_pursuit_law_leads_the_target_and_random_law_stays_in_the_ball():
     torch.testing.assert_close(a[1], torch.tensor([1.0, -1.0]) * math.sqrt(2))
     assert a[0].abs().sum() == 0
     g = torch.Generator().manual_seed(0)
-    r = patrol_task.random_acceleration(g, torch.Size([4000, 2]), 0.5, torch.float32,
-                                        torch.device("cpu"))
+    r = patrol_task.random_acceleration(
+        g, torch.Size([4000, 2]), 0.5, torch.float32, torch.device("cpu")
+    )
     assert r.norm(dim=-1).max() <= 0.5 + 1e-6 and r.norm(dim=-1).mean() > 0.3
 
 
 def test_speed_cap_spawn_area_and_specs():
-    env = PatrolEnv(num_envs=64, seed=1, v_max=0.2, arena_half_size=5.0, spawn_half_size=1.0,
-                    **PURSUIT)
+    env = PatrolEnv(
+        num_envs=64, seed=1, v_max=0.2, arena_half_size=5.0, spawn_half_size=1.0, **PURSUIT
+    )
     td = env.reset()
     assert td["agents", "position"].abs().max() <= 1.0
     for _ in range(30):
@@ -61,14 +69,17 @@ def test_speed_cap_spawn_area_and_specs():
     check_env_specs(env)
 
 
-@pytest.mark.parametrize("bad, match", [
-    (dict(noncooperative_agents=[3]), "noncooperative_agents"),
-    (dict(noncooperative_agents=[0, 1]), "at least one cooperative"),
-    (dict(noncooperative_policy="teleport"), "noncooperative_policy"),
-    (dict(noncooperative_a_max=0.0), "noncooperative_a_max"),
-    (dict(v_max=-1.0), "v_max"),
-    (dict(spawn_half_size=2.0), "spawn_half_size"),
-])
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        (dict(noncooperative_agents=[3]), "noncooperative_agents"),
+        (dict(noncooperative_agents=[0, 1]), "at least one cooperative"),
+        (dict(noncooperative_policy="teleport"), "noncooperative_policy"),
+        (dict(noncooperative_a_max=0.0), "noncooperative_a_max"),
+        (dict(v_max=-1.0), "v_max"),
+        (dict(spawn_half_size=2.0), "spawn_half_size"),
+    ],
+)
 def test_bad_settings_fail_with_their_name(bad, match):
     with pytest.raises(ValueError, match=match):
         PatrolConfig(n_agents=2, **bad)
@@ -83,8 +94,15 @@ def test_noncooperative_rows_use_the_robust_barrier_and_mask_the_pursuer():
     A, b, weight, _ = collision_rows(p, v, 0.05, 1.0, cfg, noncooperative=flag)
     A0, b0, _, _ = collision_rows(p, v, 0.05, 1.0, cfg)
     D = torch.tensor(2 * 0.05 + cfg.d_s + cfg.margin)
-    _, expected, _, _ = noncooperative_barrier(p[0, 0] - p[0, 2], v[0, 0] - v[0, 2], D,  # [d]
-                                               torch.tensor(0.5), 0.3, cfg.gamma, cfg.barrier)
+    _, expected, _, _ = noncooperative_barrier(
+        p[0, 0] - p[0, 2],
+        v[0, 0] - v[0, 2],
+        D,  # [d]
+        torch.tensor(0.5),
+        0.3,
+        cfg.gamma,
+        cfg.barrier,
+    )
     torch.testing.assert_close(b[0, 0, 1], expected)  # agent 0's row against agent 2
     torch.testing.assert_close(b[0, 0, 0], b0[0, 0, 0])  # against agent 1: cooperative split
     assert b[0, 0, 1] < b0[0, 0, 1]  # the robust row is stricter
@@ -111,15 +129,22 @@ def test_delayed_states_keep_frames_and_the_shield_reads_the_oldest():
 def test_delay_is_measured_and_prediction_plus_margin_restores_safety():
     """CI-sized version of ``python -m safe_marl.beyond --parts delay``."""
     error = prediction_error(2, PatrolConfig())
-    env = PatrolConfig(n_agents=4, checkin_agents=[0], start_clearance=0.05 + error,
-                       **OPEN_SPACE)
+    env = PatrolConfig(n_agents=4, checkin_agents=[0], start_clearance=0.05 + error, **OPEN_SPACE)
     # 32 envs: 20,480 agent-steps span whole episodes (speeds, and delay errors, grow late)
-    runs = {name: measure(env, ShieldConfig(barrier=barrier, sensing_delay=2), "nearest",
-                          20_000, num_envs=32, seed=3)
-            for name, barrier in {"raw": BarrierConfig(**PAPER),
-                                  "robust": BarrierConfig(neighbour_lag=0.2,
-                                                          neighbour_margin=error,
-                                                          **PAPER)}.items()}
+    runs = {
+        name: measure(
+            env,
+            ShieldConfig(barrier=barrier, sensing_delay=2),
+            "nearest",
+            20_000,
+            num_envs=32,
+            seed=3,
+        )
+        for name, barrier in {
+            "raw": BarrierConfig(**PAPER),
+            "robust": BarrierConfig(neighbour_lag=0.2, neighbour_margin=error, **PAPER),
+        }.items()
+    }
     assert runs["raw"]["agent_agent_steps"] > 10, runs["raw"]
     assert runs["robust"]["violating_agent_steps"] == 0, runs["robust"]
 
@@ -127,10 +152,19 @@ def test_delay_is_measured_and_prediction_plus_margin_restores_safety():
 def test_noncooperative_barrier_stops_a_pursuer_the_cooperative_split_does_not():
     """CI-sized version of ``python -m safe_marl.beyond --parts adversary`` (open space)."""
     env = PatrolConfig(noncooperative_a_max=0.45, **PURSUIT, **OPEN_SPACE)
-    runs = {nc: measure(env, ShieldConfig(noncooperative_barrier=nc,
-                                          barrier=BarrierConfig(noncooperative_a_max=0.45,
-                                                                **PAPER)),
-                        "nearest", 20_000, num_envs=128, seed=3) for nc in (False, True)}
+    runs = {
+        nc: measure(
+            env,
+            ShieldConfig(
+                noncooperative_barrier=nc, barrier=BarrierConfig(noncooperative_a_max=0.45, **PAPER)
+            ),
+            "nearest",
+            20_000,
+            num_envs=128,
+            seed=3,
+        )
+        for nc in (False, True)
+    }
     assert runs[False]["agent_noncooperative_steps"] > 0, runs[False]
     assert runs[True]["violating_agent_steps"] == 0, runs[True]
     assert runs[True]["min_gap_noncooperative"] > 0.075
@@ -154,8 +188,16 @@ def test_minimal_radius_and_prediction_error_formulas():
 
 
 def test_markdown_tables_hold_the_counts():
-    row = dict(part="delay", delay_steps=2, treatment="raw", neighbour_margin=0.0,
-               agent_steps=1234, agent_agent_steps=56, min_gap_agent=0.01, infeasible_steps=7)
+    row = dict(
+        part="delay",
+        delay_steps=2,
+        treatment="raw",
+        neighbour_margin=0.0,
+        agent_steps=1234,
+        agent_agent_steps=56,
+        min_gap_agent=0.01,
+        infeasible_steps=7,
+    )
     text = markdown([row])
     assert "| 2 | raw | 0.000 | 1,234 | **56** | 0.0100 | 7 |" in text
     assert "Non-cooperative" not in text

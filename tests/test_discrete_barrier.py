@@ -24,8 +24,13 @@ def zoh(gap, rate, alpha, t):
 
 
 @settings(max_examples=300, deadline=None)
-@given(gap=st.floats(0.0, 2.0), rate=st.floats(-3.0, 3.0), extra=st.floats(0.0, 2.0),
-       beta=st.floats(0.05, 2.0), dt=st.floats(0.01, 0.5))
+@given(
+    gap=st.floats(0.0, 2.0),
+    rate=st.floats(-3.0, 3.0),
+    extra=st.floats(0.0, 2.0),
+    beta=st.floats(0.05, 2.0),
+    dt=st.floats(0.01, 0.5),
+)
 def test_braking_bound_is_exact_and_keeps_the_invariant(gap, rate, extra, beta, dt):
     g, r = torch.tensor(gap, dtype=torch.float64), torch.tensor(rate, dtype=torch.float64)
     bound = braking_bound(g, r, beta, dt)
@@ -45,9 +50,9 @@ def test_braking_bound_is_exact_and_keeps_the_invariant(gap, rate, extra, beta, 
 def test_discrete_rows_hold_at_any_gain_where_the_inverse_barrier_overshoots():
     """One agent at full thrust into the wall, shielded, no margin: the paper's inverse barrier
     at a high gain lets the sampled system through d_s; the discrete rows do not, at any decay."""
+
     def wall_violations(barrier: BarrierConfig) -> int:
-        env_cfg = PatrolConfig(n_agents=1, checkin_agents=[0], n_obstacles=0,
-                               obstacle_positions=[])
+        env_cfg = PatrolConfig(n_agents=1, checkin_agents=[0], n_obstacles=0, obstacle_positions=[])
         env = make_env(env_cfg, ShieldConfig(barrier=barrier), 64, 0)
         td = env.reset()
         hits = 0
@@ -73,8 +78,11 @@ def test_discrete_barrier_validates_its_gain():
 
 
 def test_go_to_target_is_the_clipped_pd_law_and_reads_the_target():
-    p, v, target = torch.tensor([[0.0, 0.0]]), torch.tensor([[0.1, 0.0]]), torch.tensor(
-        [[0.05, 0.0]])
+    p, v, target = (
+        torch.tensor([[0.0, 0.0]]),
+        torch.tensor([[0.1, 0.0]]),
+        torch.tensor([[0.05, 0.0]]),
+    )
     assert torch.allclose(go_to_target(p, v, target, 4.0, 3.0, 1.0), torch.tensor([[-0.1, 0.0]]))
     far = go_to_target(p, v, torch.tensor([[3.0, 4.0]]), 4.0, 3.0, 1.0)
     assert torch.allclose(far.norm(dim=-1), torch.tensor([1.0]))
@@ -97,9 +105,11 @@ def test_reference_controller_does_the_task_and_the_shield_cost_is_measured():
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
-@given(x=st.lists(st.floats(-1.0, 1.0), min_size=8, max_size=8),
-       nominal=st.lists(st.floats(-3.0, 3.0), min_size=4, max_size=4),
-       decay=st.sampled_from([1.0, 0.3, 0.01]))
+@given(
+    x=st.lists(st.floats(-1.0, 1.0), min_size=8, max_size=8),
+    nominal=st.lists(st.floats(-3.0, 3.0), min_size=4, max_size=4),
+    decay=st.sampled_from([1.0, 0.3, 0.01]),
+)
 def test_shielded_pair_stays_apart_from_any_invariant_state(x, nominal, decay):
     """Two agents anywhere in the shared invariant (each share covers its own stopping
     excursion), any nominal actions: the shielded step is feasible and the exact next state
@@ -116,21 +126,29 @@ def test_shielded_pair_stays_apart_from_any_invariant_state(x, nominal, decay):
 
     def shares(p, v):
         dp = (p[0, 0] - p[0, 1]).view(2, 1)
-        return [float(discrete_shared_barrier(dp * s, v[0, i].view(2, 1), v[0, 1 - i].view(2, 1),
-                                              torch.tensor(D), BETA, dt)[2])
-                for i, s in ((0, 1), (1, -1))]
+        return [
+            float(
+                discrete_shared_barrier(
+                    dp * s, v[0, i].view(2, 1), v[0, 1 - i].view(2, 1), torch.tensor(D), BETA, dt
+                )[2]
+            )
+            for i, s in ((0, 1), (1, -1))
+        ]
 
     def in_invariant(p, v):
         dp = p[0, 0] - p[0, 1]
         w = dp / dp.norm()
         own = [(-(w * v[0, 0]).sum()).clamp_min(0), ((w * v[0, 1]).sum()).clamp_min(0)]
-        return all(share - BETA * dt**2 / 2 - u**2 / (2 * BETA) >= -1e-9
-                   for share, u in zip(shares(p, v), own, strict=True))
+        return all(
+            share - BETA * dt**2 / 2 - u**2 / (2 * BETA) >= -1e-9
+            for share, u in zip(shares(p, v), own, strict=True)
+        )
 
     assume((p[0, 0] - p[0, 1]).norm() > D and in_invariant(p, v))
     shield = CBFSafetyFilter(r, 1.0, barrier)
-    safe, _, _, infeasible, _, _ = shield(torch.tensor(nominal, dtype=torch.float64).view(1, 2, 2),
-                                          p, v)
+    safe, _, _, infeasible, _, _ = shield(
+        torch.tensor(nominal, dtype=torch.float64).view(1, 2, 2), p, v
+    )
     assert not infeasible.any()
     p1 = p + v * dt + safe * dt**2 / 2
     assert (p1[0, 0] - p1[0, 1]).norm() - 2 * r > d_s

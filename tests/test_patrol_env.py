@@ -116,13 +116,15 @@ def test_action_outside_ball_is_scaled_radially(a_max, action, applied):
     place(env, [[-0.5, 0.0], [0.5, 0.0]])
     out = step(env, action)
     applied = torch.tensor(applied)
-    torch.testing.assert_close(out["agents", "applied_acceleration"][0], applied, atol=ATOL,
-                               rtol=0)
+    torch.testing.assert_close(out["agents", "applied_acceleration"][0], applied, atol=ATOL, rtol=0)
     # and it is the scaled acceleration that drives the dynamics
     torch.testing.assert_close(out["agents", "velocity"][0], applied * 0.1, atol=ATOL, rtol=0)
-    torch.testing.assert_close(out["agents", "position"][0],
-                               torch.tensor([[-0.5, 0.0], [0.5, 0.0]]) + applied * 0.005,
-                               atol=ATOL, rtol=0)
+    torch.testing.assert_close(
+        out["agents", "position"][0],
+        torch.tensor([[-0.5, 0.0], [0.5, 0.0]]) + applied * 0.005,
+        atol=ATOL,
+        rtol=0,
+    )
 
 
 @settings(max_examples=60, deadline=None)
@@ -148,34 +150,46 @@ def test_wall_is_rigid_and_inelastic():
     place(env, [[0.9, 0.2], [-0.3, -0.93]], velocity=[[1.0, 0.3], [0.0, -0.5]])
     out = step(env, [[1.0, 0.0], [0.0, -1.0]])
     # free flight would give x = 0.9 + 0.1 + 0.005 = 1.005 and y = -0.93 - 0.05 - 0.005 = -0.985
-    torch.testing.assert_close(out["agents", "position"][0],
-                               torch.tensor([[0.95, 0.23], [-0.3, -0.95]]), atol=ATOL, rtol=0)
-    torch.testing.assert_close(out["agents", "velocity"][0],
-                               torch.tensor([[0.0, 0.3], [0.0, 0.0]]), atol=ATOL, rtol=0)
+    torch.testing.assert_close(
+        out["agents", "position"][0], torch.tensor([[0.95, 0.23], [-0.3, -0.95]]), atol=ATOL, rtol=0
+    )
+    torch.testing.assert_close(
+        out["agents", "velocity"][0], torch.tensor([[0.0, 0.3], [0.0, 0.0]]), atol=ATOL, rtol=0
+    )
     assert out["agents", "violation_wall"][0, :, 0].tolist() == [True, True]
-    torch.testing.assert_close(out["agents", "min_gap"][0, :, 0], torch.zeros(2), atol=ATOL,
-                               rtol=0)
+    torch.testing.assert_close(out["agents", "min_gap"][0, :, 0], torch.zeros(2), atol=ATOL, rtol=0)
     # pushing on keeps it on the wall with zero outward speed; pulling away leaves the wall
     out = step(env, [[1.0, 0.0], [0.0, 1.0]])
-    torch.testing.assert_close(out["agents", "position"][0],
-                               torch.tensor([[0.95, 0.26], [-0.3, -0.945]]), atol=ATOL, rtol=0)
-    torch.testing.assert_close(out["agents", "velocity"][0],
-                               torch.tensor([[0.0, 0.3], [0.0, 0.1]]), atol=ATOL, rtol=0)
+    torch.testing.assert_close(
+        out["agents", "position"][0],
+        torch.tensor([[0.95, 0.26], [-0.3, -0.945]]),
+        atol=ATOL,
+        rtol=0,
+    )
+    torch.testing.assert_close(
+        out["agents", "velocity"][0], torch.tensor([[0.0, 0.3], [0.0, 0.1]]), atol=ATOL, rtol=0
+    )
     # braking too late: x = 0.949 + 0.008 - 0.005 = 0.952 is put back on the wall, but the
     # velocity 0.08 - 0.1 = -0.02 already points inward and is kept
     place(env, [[0.949, 0.0], [-0.5, 0.0]], velocity=[[0.08, 0.0], [0.0, 0.0]])
     out = step(env, [[-1.0, 0.0], [0.0, 0.0]])
-    torch.testing.assert_close(out["agents", "position"][0, 0], torch.tensor([0.95, 0.0]),
-                               atol=ATOL, rtol=0)
-    torch.testing.assert_close(out["agents", "velocity"][0, 0], torch.tensor([-0.02, 0.0]),
-                               atol=ATOL, rtol=0)
+    torch.testing.assert_close(
+        out["agents", "position"][0, 0], torch.tensor([0.95, 0.0]), atol=ATOL, rtol=0
+    )
+    torch.testing.assert_close(
+        out["agents", "velocity"][0, 0], torch.tensor([-0.02, 0.0]), atol=ATOL, rtol=0
+    )
     # full thrust into a corner for 40 steps: never outside [-1 + r, 1 - r]
     place(env, [[0.5, 0.5], [-0.5, -0.5]])
     for _ in range(40):
         out = step(env, [[0.7, 0.7], [-0.7, -0.7]])
         assert out["agents", "position"].abs().max() <= 0.95 + 1e-6
-    torch.testing.assert_close(out["agents", "position"][0],
-                               torch.tensor([[0.95, 0.95], [-0.95, -0.95]]), atol=ATOL, rtol=0)
+    torch.testing.assert_close(
+        out["agents", "position"][0],
+        torch.tensor([[0.95, 0.95], [-0.95, -0.95]]),
+        atol=ATOL,
+        rtol=0,
+    )
     assert out["agents", "velocity"].abs().max() == 0.0
 
 
@@ -225,8 +239,12 @@ def test_reward_patrolman_two_checked_in():
 
 def test_reward_patrolman_one_at_waypoint_gets_no_checkin_bonus():
     env = make_env()
-    place(env, [[0.2, 0.2], [-0.2, -0.2]], obstacles=OBSTACLES_FAR,
-          target=[[0.2, 0.2], CHECKIN[0].tolist()])
+    place(
+        env,
+        [[0.2, 0.2], [-0.2, -0.2]],
+        obstacles=OBSTACLES_FAR,
+        target=[[0.2, 0.2], CHECKIN[0].tolist()],
+    )
     out = step(env)
     assert rewards(out) == pytest.approx([200.0, 200.0])
     assert out["agents", "targets_reached"][0, :, 0].tolist() == [1, 0]  # waypoint counted
@@ -251,12 +269,20 @@ def test_patrol_reward_pure_function():
     gaps = torch.tensor([[[0.1, 0.5, 2.0], [0.25, 0.3, 0.0]]])
     nearby = torch.tensor([[[True, True, False], [True, True, True]]])
     checked_in = torch.tensor([[False, True]])
-    r = patrol_task.patrol_reward(gaps, nearby, checked_in, d_s=0.25, reward_collision=-7.0,
-                                  reward_safe=3.0, reward_checkin=11.0)
+    r = patrol_task.patrol_reward(
+        gaps,
+        nearby,
+        checked_in,
+        d_s=0.25,
+        reward_collision=-7.0,
+        reward_safe=3.0,
+        reward_checkin=11.0,
+    )
     # agent 0: -7 (0.1 <= 0.25) + 3 + 0 (not nearby); agent 1: -7 (boundary) + 11 - 7
     assert r.tolist() == [[-4.0, -3.0]]
-    r = patrol_task.patrol_reward(gaps, torch.ones_like(nearby), torch.zeros_like(checked_in),
-                                  0.075, -50.0, 50.0, 100.0)
+    r = patrol_task.patrol_reward(
+        gaps, torch.ones_like(nearby), torch.zeros_like(checked_in), 0.075, -50.0, 50.0, 100.0
+    )
     assert r.tolist() == [[150.0, 50.0]]
 
 
@@ -264,8 +290,9 @@ def test_progress_shaping_pays_distance_closed_and_keeps_the_task_reward():
     env = make_env(reward_progress=10.0)
     # both agents at rest, far from everything; agent 0 heads straight at its target with
     # a = 1 along +x: it moves a dt^2 / 2 = 0.005 closer; agent 1 accelerates away (-y)
-    place(env, [[0.2, 0.2], [-0.2, -0.2]], obstacles=OBSTACLES_FAR,
-          target=[[0.6, 0.2], [-0.2, 0.3]])
+    place(
+        env, [[0.2, 0.2], [-0.2, -0.2]], obstacles=OBSTACLES_FAR, target=[[0.6, 0.2], [-0.2, 0.3]]
+    )
     out = step(env, [[1.0, 0.0], [0.0, -1.0]])
     assert out["agents", "task_reward"][0, :, 0].tolist() == pytest.approx([200.0, 200.0])
     assert rewards(out) == pytest.approx([200.0 + 10 * 0.005, 200.0 - 10 * 0.005], abs=1e-4)
@@ -323,8 +350,7 @@ def test_violations_pure_function():
     # only agents 0 and 1 close, agent 2 in a corner (two walls): 1 + 2
     gap_agents = torch.tensor([[inf, 0.05, 0.5], [0.05, inf, 0.5], [0.5, 0.5, inf]])
     gap_walls = torch.tensor([[0.5] * 4, [0.5] * 4, [0.01, 0.5, 0.5, 0.02]])
-    hit_a, hit_o, hit_w, pairs = physics.violations(gap_agents, gap_obstacles + 1, gap_walls,
-                                                    0.075)
+    hit_a, hit_o, hit_w, pairs = physics.violations(gap_agents, gap_obstacles + 1, gap_walls, 0.075)
     assert pairs.item() == 3
     assert hit_a.tolist() == [True, True, False]
     assert hit_o.tolist() == [False, False, False]
@@ -332,29 +358,40 @@ def test_violations_pure_function():
 
 
 def test_env_counts_violating_pairs_and_flags():
-    env = make_env(num_envs=3, n_agents=4, n_obstacles=1, obstacle_positions=[[0.65, 0.5]],
-                   checkin_points=[[-0.75, -0.75], [0.0, 0.05]])  # clear of the obstacle
-    place(env, [
-        # env 0: a triangle of agents 0.15 apart (gaps ~0.05) and agent 3 at gap 0.05 from both
-        # the obstacle (centre 0.25 away) and the +x wall
-        [[-0.4, 0.0], [-0.25, 0.0], [-0.325, 0.13], [0.9, 0.5]],
-        # env 1: all safe
-        [[-0.5, -0.5], [0.5, -0.5], [-0.5, 0.5], [0.2, 0.1]],
-        # env 2: agent 0 in the corner (gap 0.02 to two walls), the rest safe
-        [[-0.93, 0.93], [0.5, -0.5], [-0.5, -0.5], [0.2, 0.1]],
-    ])
+    env = make_env(
+        num_envs=3,
+        n_agents=4,
+        n_obstacles=1,
+        obstacle_positions=[[0.65, 0.5]],
+        checkin_points=[[-0.75, -0.75], [0.0, 0.05]],
+    )  # clear of the obstacle
+    place(
+        env,
+        [
+            # env 0: a triangle of agents 0.15 apart (gaps ~0.05) and agent 3 at gap 0.05 from both
+            # the obstacle (centre 0.25 away) and the +x wall
+            [[-0.4, 0.0], [-0.25, 0.0], [-0.325, 0.13], [0.9, 0.5]],
+            # env 1: all safe
+            [[-0.5, -0.5], [0.5, -0.5], [-0.5, 0.5], [0.2, 0.1]],
+            # env 2: agent 0 in the corner (gap 0.02 to two walls), the rest safe
+            [[-0.93, 0.93], [0.5, -0.5], [-0.5, -0.5], [0.2, 0.1]],
+        ],
+    )
     out = step(env)
     assert out["violating_pairs"][:, 0].tolist() == [3 + 1 + 1, 0, 2]
     assert out["collision"][:, 0].tolist() == [True, False, True]
-    flags = {k: out["agents", f"violation_{k}"][..., 0].tolist()
-             for k in ("agent", "obstacle", "wall")}
+    flags = {
+        k: out["agents", f"violation_{k}"][..., 0].tolist() for k in ("agent", "obstacle", "wall")
+    }
     assert flags["agent"] == [[True] * 3 + [False], [False] * 4, [False] * 4]
     assert flags["obstacle"] == [[False] * 3 + [True], [False] * 4, [False] * 4]
     assert flags["wall"] == [[False] * 3 + [True], [False] * 4, [True] + [False] * 3]
-    torch.testing.assert_close(out["agents", "min_gap"][0, 3, 0], torch.tensor(0.05), atol=ATOL,
-                               rtol=0)
-    torch.testing.assert_close(out["agents", "min_gap"][2, 0, 0], torch.tensor(0.02), atol=ATOL,
-                               rtol=0)
+    torch.testing.assert_close(
+        out["agents", "min_gap"][0, 3, 0], torch.tensor(0.05), atol=ATOL, rtol=0
+    )
+    torch.testing.assert_close(
+        out["agents", "min_gap"][2, 0, 0], torch.tensor(0.02), atol=ATOL, rtol=0
+    )
 
 
 # ---------------------------------------------------------------------------------- 6. resets
@@ -365,8 +402,10 @@ def test_partial_reset_only_touches_selected_envs():
     for _ in range(5):
         td["agents", "action"] = torch.rand(4, 2, 2, generator=g) * 2 - 1
         td = step_mdp(env.step(td))
-    before = {k: getattr(env, k).clone() for k in
-              ("position", "velocity", "target", "checkin_index", "targets_reached")}
+    before = {
+        k: getattr(env, k).clone()
+        for k in ("position", "velocity", "target", "checkin_index", "targets_reached")
+    }
     assert (before["velocity"].abs().sum((-1, -2)) > 0).all()  # the check below means something
     mask = torch.tensor([True, False, True, False])
     td["_reset"] = mask.unsqueeze(-1)
@@ -423,10 +462,12 @@ def _rollout(env, actions):
 def test_same_seed_same_rollout_different_seed_different_start():
     g = torch.Generator().manual_seed(1)
     actions = torch.rand(40, 4, 2, 2, generator=g) * 3 - 1.5  # includes actions off the ball
-    first_a, pos_a, rew_a = _rollout(PatrolEnv(num_envs=4, seed=123, random_obstacles=True),
-                                     actions)
-    first_b, pos_b, rew_b = _rollout(PatrolEnv(num_envs=4, seed=123, random_obstacles=True),
-                                     actions)
+    first_a, pos_a, rew_a = _rollout(
+        PatrolEnv(num_envs=4, seed=123, random_obstacles=True), actions
+    )
+    first_b, pos_b, rew_b = _rollout(
+        PatrolEnv(num_envs=4, seed=123, random_obstacles=True), actions
+    )
     assert torch.equal(first_a, first_b)
     assert torch.equal(pos_a, pos_b)
     assert torch.equal(rew_a, rew_b)
@@ -437,6 +478,7 @@ def test_same_seed_same_rollout_different_seed_different_start():
     assert torch.equal(other.reset()["agents", "position"], first_a)
 
 
+@pytest.mark.slow
 def test_compiled_step_matches_eager():
     """``compile=True`` runs the same transition and observation through ``torch.compile``:
     every entry of a 40-step rollout (with collisions and reached targets) matches the eager
@@ -527,8 +569,10 @@ def test_bad_num_envs_raises():
 # ---------------------------------------------------------------------------------- 9. starts
 @pytest.mark.parametrize(
     "num_envs, overrides",
-    [(2048, dict(random_obstacles=True)),
-     (512, dict(n_agents=5, n_obstacles=6, random_obstacles=True))],
+    [
+        (2048, dict(random_obstacles=True)),
+        (512, dict(n_agents=5, n_obstacles=6, random_obstacles=True)),
+    ],
     ids=["default-random-obstacles", "5agents-6random-obstacles"],
 )
 def test_initial_states_are_collision_free(num_envs, overrides):
@@ -564,8 +608,12 @@ def test_initial_states_are_collision_free(num_envs, overrides):
 # ---------------------------------------------------------------------------------- 10. obs
 @pytest.mark.parametrize(
     "n, m, extra",
-    [(2, 3, {}), (3, 2, dict(obstacle_positions=[[0.5, 0.5], [-0.5, -0.5]])),
-     (5, 6, dict(random_obstacles=True)), (1, 0, dict(checkin_agents=[0], obstacle_positions=[]))],
+    [
+        (2, 3, {}),
+        (3, 2, dict(obstacle_positions=[[0.5, 0.5], [-0.5, -0.5]])),
+        (5, 6, dict(random_obstacles=True)),
+        (1, 0, dict(checkin_agents=[0], obstacle_positions=[])),
+    ],
 )
 def test_observation_shape(n, m, extra):
     env = PatrolEnv(num_envs=3, seed=0, n_agents=n, n_obstacles=m, **extra)
@@ -575,8 +623,13 @@ def test_observation_shape(n, m, extra):
 
 
 def test_observation_is_local_and_masked():
-    env = make_env(n_agents=3, n_obstacles=2, obstacle_positions=[[0.0, 0.42], [0.8, -0.6]],
-                   sensing_radius=0.3, checkin_points=CHECKIN[[0, 2, 3, 4]].tolist())
+    env = make_env(
+        n_agents=3,
+        n_obstacles=2,
+        obstacle_positions=[[0.0, 0.42], [0.8, -0.6]],
+        sensing_radius=0.3,
+        checkin_points=CHECKIN[[0, 2, 3, 4]].tolist(),
+    )
     p = torch.tensor([[0.0, 0.0], [0.2, 0.0], [-0.6, 0.0]])
     v = torch.tensor([[0.1, 0.2], [-0.3, 0.0], [0.0, 0.4]])
     cp0 = CHECKIN[0].tolist()
@@ -584,17 +637,53 @@ def test_observation_is_local_and_masked():
     place(env, p - v * 0.1, v, target=[[0.5, 0.5], cp0, [-0.6, 0.5]])
     obs = step(env)["agents", "observation"][0]
     z5, z4 = [0.0] * 5, [0.0] * 4
-    expected = torch.tensor([
-        # own p, own v, target - p, role | agent 1 (gap 0.1) seen, agent 2 (gap 0.5) hidden |
-        # obstacle 0 (gap 0.22) seen, obstacle 1 (gap 0.8) hidden
-        [0.0, 0.0, 0.1, 0.2, 0.5, 0.5, 0.0,
-         0.2, 0.0, -0.4, -0.2, 1.0, *z5,
-         0.0, 0.42, 0.15, 1.0, *z4],
-        # agent 1: agent 0 seen, agent 2 (gap 0.7) hidden; obstacle 0 (gap 0.265) seen
-        [0.2, 0.0, -0.3, 0.0, cp0[0] - 0.2, cp0[1], 1.0,
-         -0.2, 0.0, 0.4, 0.2, 1.0, *z5,
-         -0.2, 0.42, 0.15, 1.0, *z4],
-        # agent 2 sees nothing: agents at gaps 0.5 / 0.7, obstacles at 0.53 / 1.32
-        [-0.6, 0.0, 0.0, 0.4, 0.0, 0.5, 0.0, *z5, *z5, *z4, *z4],
-    ])
+    expected = torch.tensor(
+        [
+            # own p, own v, target - p, role | agent 1 (gap 0.1) seen, agent 2 (gap 0.5) hidden |
+            # obstacle 0 (gap 0.22) seen, obstacle 1 (gap 0.8) hidden
+            [
+                0.0,
+                0.0,
+                0.1,
+                0.2,
+                0.5,
+                0.5,
+                0.0,
+                0.2,
+                0.0,
+                -0.4,
+                -0.2,
+                1.0,
+                *z5,
+                0.0,
+                0.42,
+                0.15,
+                1.0,
+                *z4,
+            ],
+            # agent 1: agent 0 seen, agent 2 (gap 0.7) hidden; obstacle 0 (gap 0.265) seen
+            [
+                0.2,
+                0.0,
+                -0.3,
+                0.0,
+                cp0[0] - 0.2,
+                cp0[1],
+                1.0,
+                -0.2,
+                0.0,
+                0.4,
+                0.2,
+                1.0,
+                *z5,
+                -0.2,
+                0.42,
+                0.15,
+                1.0,
+                *z4,
+            ],
+            # agent 2 sees nothing: agents at gaps 0.5 / 0.7, obstacles at 0.53 / 1.32
+            [-0.6, 0.0, 0.0, 0.4, 0.0, 0.5, 0.0, *z5, *z5, *z4, *z4],
+        ]
+    )
     torch.testing.assert_close(obs, expected, atol=ATOL, rtol=0)

@@ -17,8 +17,7 @@ AGENTS = ["patrolman_0", "patrolman_1"]
 
 
 def fixed_actions(env: PatrolParallelEnv) -> dict[str, np.ndarray]:
-    return {a: np.array([0.3 * (i + 1), -0.5], dtype=np.float32)
-            for i, a in enumerate(env.agents)}
+    return {a: np.array([0.3 * (i + 1), -0.5], dtype=np.float32) for i, a in enumerate(env.agents)}
 
 
 def rollout_obs(seed: int, steps: int = 20) -> list[dict[str, np.ndarray]]:
@@ -102,22 +101,23 @@ def test_view_agrees_with_batched_env() -> None:
     td = batched.reset()
     for step in range(30):
         for i, agent in enumerate(AGENTS):
-            np.testing.assert_allclose(obs[agent], td["agents", "observation"][0, i].numpy(),
-                                       atol=1e-6, rtol=0)
+            np.testing.assert_allclose(
+                obs[agent], td["agents", "observation"][0, i].numpy(), atol=1e-6, rtol=0
+            )
             assert infos[agent]["min_gap"] == pytest.approx(
-                td["agents", "min_gap"][0, i, 0].item(), abs=1e-6)
+                td["agents", "min_gap"][0, i, 0].item(), abs=1e-6
+            )
             assert infos[agent]["targets_reached"] == td["agents", "targets_reached"][0, i, 0]
         # includes actions longer than a_max, which both must scale onto the ball the same way
         action = rng.uniform(-1.5, 1.5, size=(2, 2)).astype(np.float32)
         obs, rewards, terms, truncs, infos = view.step(dict(zip(AGENTS, action, strict=True)))
-        td = batched.step(TensorDict(
-            {"agents": {"action": torch.as_tensor(action).unsqueeze(0)}}, batch_size=[1]
-        ))["next"]
+        td = batched.step(
+            TensorDict({"agents": {"action": torch.as_tensor(action).unsqueeze(0)}}, batch_size=[1])
+        )["next"]
         for i, agent in enumerate(AGENTS):
             assert isinstance(rewards[agent], float)
             assert isinstance(terms[agent], bool) and isinstance(truncs[agent], bool)
-            assert rewards[agent] == pytest.approx(td["agents", "reward"][0, i, 0].item(),
-                                                   abs=1e-6)
+            assert rewards[agent] == pytest.approx(td["agents", "reward"][0, i, 0].item(), abs=1e-6)
             assert terms[agent] is False and truncs[agent] is False, step
     assert any(r != 0.0 for r in rewards.values())
 
@@ -141,10 +141,17 @@ def test_episode_truncates_at_max_steps() -> None:
 def test_infos_report_wall_violation() -> None:
     env = PatrolParallelEnv()
     _, infos = env.reset(seed=0)
-    assert set(infos["patrolman_0"]) == {"min_gap", "violation_agent", "violation_obstacle",
-                                         "violation_wall", "targets_reached"}
-    push_left = {"patrolman_0": np.array([-1.0, 0.0], np.float32),
-                 "patrolman_1": np.zeros(2, np.float32)}
+    assert set(infos["patrolman_0"]) == {
+        "min_gap",
+        "violation_agent",
+        "violation_obstacle",
+        "violation_wall",
+        "targets_reached",
+    }
+    push_left = {
+        "patrolman_0": np.array([-1.0, 0.0], np.float32),
+        "patrolman_1": np.zeros(2, np.float32),
+    }
     for _ in range(25):  # 0.5 * a * t^2 = 3.1 > arena width: agent 0 ends on the left wall
         _, _, _, _, infos = env.step(push_left)
     info = infos["patrolman_0"]
@@ -189,11 +196,14 @@ def test_render_mode_checks() -> None:
         assert env.render() is None
 
 
-@pytest.mark.parametrize("kwargs, group", [
-    ({}, "patrolman"),
-    ({"use_mask": True}, "patrolman"),
-    ({"group_map": {"agents": AGENTS}}, "agents"),
-])
+@pytest.mark.parametrize(
+    "kwargs, group",
+    [
+        ({}, "patrolman"),
+        ({"use_mask": True}, "patrolman"),
+        ({"group_map": {"agents": AGENTS}}, "agents"),
+    ],
+)
 def test_torchrl_pettingzoo_wrapper(kwargs: dict, group: str) -> None:
     env = PettingZooWrapper(PatrolParallelEnv(), **kwargs)
     assert env.group_map == {group: AGENTS}

@@ -50,8 +50,11 @@ BAND = {F64: 1e-8, F32: 1e-4}
 REFERENCE_SOLVER = {"norm": "clarabel", "box": "daqp"}
 CASES = ("feasible", "single", "near_parallel", "many", "through_nominal", "infeasible")
 N_INSTANCES = {2: 10_000, 3: 1_000}
-HYPOTHESIS = settings(max_examples=60, deadline=None,
-                      suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+HYPOTHESIS = settings(
+    max_examples=60,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -66,7 +69,10 @@ def _one_thread():
 
 REFERENCE_PARAMS = [
     pytest.param(bound, case, d, dtype, id=f"{bound}-{case}-d{d}-{str(dtype)[-7:]}")
-    for bound in ("norm", "box") for case in CASES for d in (2, 3) for dtype in (F64, F32)
+    for bound in ("norm", "box")
+    for case in CASES
+    for d in (2, 3)
+    for dtype in (F64, F32)
 ]
 
 
@@ -89,8 +95,9 @@ def _unit(rng: np.random.Generator, *shape: int) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-def _inside(rng: np.random.Generator, n: int, d: int, bound: str, a_max: np.ndarray,
-            frac: float) -> np.ndarray:
+def _inside(
+    rng: np.random.Generator, n: int, d: int, bound: str, a_max: np.ndarray, frac: float
+) -> np.ndarray:
     """Uniform points of the bound set scaled by ``frac``."""
     if bound == "norm":
         radius = frac * a_max * rng.uniform(0, 1, n) ** (1 / d)
@@ -163,13 +170,15 @@ def reference_case(case: str, bound: str, d: int) -> Instances:
     seed = 1000 * CASES.index(case) + 10 * d + (bound == "box")
     u, A, b, a_max = make_instances(case, bound, d, N_INSTANCES[d], seed)
     start = time.perf_counter()
-    ref, feasible = solve_reference(u, A, b, a_max=a_max, bound=bound,
-                                    solver=REFERENCE_SOLVER[bound])
+    ref, feasible = solve_reference(
+        u, A, b, a_max=a_max, bound=bound, solver=REFERENCE_SOLVER[bound]
+    )
     return Instances(u, A, b, a_max, ref, feasible, time.perf_counter() - start)
 
 
-def violation(u: np.ndarray, A: np.ndarray, b: np.ndarray, a_max: np.ndarray,
-              bound: str) -> np.ndarray:
+def violation(
+    u: np.ndarray, A: np.ndarray, b: np.ndarray, a_max: np.ndarray, bound: str
+) -> np.ndarray:
     """Max violation ``[N]`` of the normalised rows and the bound at ``u`` (float64)."""
     norm = np.linalg.norm(A, axis=-1)
     rows = (np.einsum("nkd,nd->nk", A, u) - b) / np.where(norm > 0, norm, 1)
@@ -209,9 +218,11 @@ def test_against_reference(bound: str, case: str, d: int, dtype: torch.dtype) ->
     bad_alarm = false_alarm & (relaxation > band)
     bad_miss = missed & (viol > band)
     for i in np.flatnonzero(bad_alarm | bad_miss)[:3]:
-        print(f"flag disagreement {i}: u_hat={inst.u_hat[i].tolist()} A={inst.A[i].tolist()} "
-              f"b={inst.b[i].tolist()} a_max={inst.a_max[i]} ours={action[i]} "
-              f"relaxation={relaxation[i]} viol={viol[i]} ref={inst.ref[i]}")
+        print(
+            f"flag disagreement {i}: u_hat={inst.u_hat[i].tolist()} A={inst.A[i].tolist()} "
+            f"b={inst.b[i].tolist()} a_max={inst.a_max[i]} ours={action[i]} "
+            f"relaxation={relaxation[i]} viol={viol[i]} ref={inst.ref[i]}"
+        )
     assert not bad_alarm.any() and not bad_miss.any()
     assert (relaxation[~flagged] == 0).all() and (relaxation[flagged] > 0).all()
 
@@ -219,11 +230,13 @@ def test_against_reference(bound: str, case: str, d: int, dtype: torch.dtype) ->
     err = np.abs(action - inst.ref).max(-1)
     err = np.where(inst.feasible, err, 0.0)
     worst = int(err.argmax())
-    print(f"\n[{bound} {case} d={d} {dtype}] N={len(err)} ref-feasible={inst.feasible.sum()} "
-          f"flagged={flagged.sum()} max err={err.max():.3g} p99.9="
-          f"{np.quantile(err[inst.feasible], 0.999) if inst.feasible.any() else 0:.3g} "
-          f"band disagreements={false_alarm.sum()}+{missed.sum()} "
-          f"ours {ours_s:.2f}s ref {inst.seconds:.2f}s")
+    print(
+        f"\n[{bound} {case} d={d} {dtype}] N={len(err)} ref-feasible={inst.feasible.sum()} "
+        f"flagged={flagged.sum()} max err={err.max():.3g} p99.9="
+        f"{np.quantile(err[inst.feasible], 0.999) if inst.feasible.any() else 0:.3g} "
+        f"band disagreements={false_alarm.sum()}+{missed.sum()} "
+        f"ours {ours_s:.2f}s ref {inst.seconds:.2f}s"
+    )
     if case == "feasible":  # minimal interference, bit-for-bit in either precision
         assert inst.feasible.all() and not flagged.any()
         assert torch.equal(sol.action, u)
@@ -237,14 +250,17 @@ def test_against_reference(bound: str, case: str, d: int, dtype: torch.dtype) ->
             f"{(err > ERR[dtype]).sum()} instances above {ERR[dtype]}; worst {worst}: "
             f"u_hat={inst.u_hat[worst].tolist()} A={inst.A[worst].tolist()} "
             f"b={inst.b[worst].tolist()} a_max={inst.a_max[worst]}: ours={action[worst]} "
-            f"reference={inst.ref[worst]}")
+            f"reference={inst.ref[worst]}"
+        )
 
 
 def test_reference_solvers_agree() -> None:
     """The reference itself: its box solvers agree; norm needs Clarabel; known solutions."""
     u, A, b, a_max = make_instances("many", "box", 2, 200, seed=7)
-    runs = [solve_reference(u, A, b, a_max=a_max, bound="box", solver=s)
-            for s in ("daqp", "quadprog", "clarabel")]
+    runs = [
+        solve_reference(u, A, b, a_max=a_max, bound="box", solver=s)
+        for s in ("daqp", "quadprog", "clarabel")
+    ]
     for x, feasible in runs[1:]:
         np.testing.assert_array_equal(feasible, runs[0][1])
         np.testing.assert_allclose(x, runs[0][0], atol=1e-9)
@@ -317,18 +333,30 @@ def test_result_is_feasible(instance) -> None:
     if _never_satisfiable(A, b):
         assert sol.infeasible and (action == 0).all()
         return
-    _, feasible = solve_reference(u[None], A[None], b[None], a_max=a_max, bound=bound,
-                                  solver=REFERENCE_SOLVER[bound])
+    _, feasible = solve_reference(
+        u[None], A[None], b[None], a_max=a_max, bound=bound, solver=REFERENCE_SOLVER[bound]
+    )
     scale = 1 + np.linalg.norm(u) + a_max
     tol = 1e-8 * scale
     relaxation = float(sol.relaxation)
     if feasible[0]:
         assert not sol.infeasible or relaxation <= BAND[F64] * scale
     else:
-        assert sol.infeasible or violation(action[None], A[None], b[None], np.array([a_max]),
-                                           bound)[0] <= BAND[F64] * scale
-    assert violation(action[None], A[None], b[None] + relaxation * np.linalg.norm(A, axis=-1),
-                     np.array([a_max]), bound)[0] <= tol
+        assert (
+            sol.infeasible
+            or violation(action[None], A[None], b[None], np.array([a_max]), bound)[0]
+            <= BAND[F64] * scale
+        )
+    assert (
+        violation(
+            action[None],
+            A[None],
+            b[None] + relaxation * np.linalg.norm(A, axis=-1),
+            np.array([a_max]),
+            bound,
+        )[0]
+        <= tol
+    )
 
 
 @st.composite
@@ -423,13 +451,17 @@ def test_batch_shapes_and_row_mask(data) -> None:
     a_max_t = torch.as_tensor(a_max)
     sol = solve_safety_qp(*_torch(u, A, b), a_max=a_max_t, bound=bound)
     assert sol.action.shape == (3, 4, 5, d) and sol.infeasible.shape == (3, 4, 5)
-    flat = solve_safety_qp(*_torch(u.reshape(60, d), A.reshape(60, k, d), b.reshape(60, k)),
-                           a_max=a_max_t.expand(3, 4, 5).reshape(60), bound=bound)
+    flat = solve_safety_qp(
+        *_torch(u.reshape(60, d), A.reshape(60, k, d), b.reshape(60, k)),
+        a_max=a_max_t.expand(3, 4, 5).reshape(60),
+        bound=bound,
+    )
     torch.testing.assert_close(sol.action.reshape(60, d), flat.action, rtol=0, atol=1e-12)
     assert torch.equal(sol.infeasible.reshape(60), flat.infeasible)
     for i, j, m in [(0, 0, 0), (2, 3, 4)]:
-        one = solve_safety_qp(*_torch(u[i, j, m], A[i, j, m], b[i, j, m]),
-                              a_max=float(a_max[i, 0, m]), bound=bound)
+        one = solve_safety_qp(
+            *_torch(u[i, j, m], A[i, j, m], b[i, j, m]), a_max=float(a_max[i, 0, m]), bound=bound
+        )
         torch.testing.assert_close(sol.action[i, j, m], one.action, rtol=0, atol=1e-12)
         assert sol.infeasible[i, j, m] == one.infeasible
 
@@ -469,19 +501,49 @@ SLACK_ROW_3 = (([-1.0, -1.0, -1.0], 1.5),)
 SPHERE_POINT = np.array([np.sqrt(0.75), 0.5])  # where u_2 <= 0.5 meets the unit circle
 GRADCHECK_CASES = {  # name: (instance, active_rows, norm_active)
     "0 active": (_vertex_case([], [], [0.2, -0.1], [], [0.0, 0.0], extra=SLACK_ROW), 0, False),
-    "1 active": (_vertex_case([[0.6, 0.8]], [2.0], [0.18, 0.24], [0.4], [-0.16, 0.12],
-                              extra=SLACK_ROW), 1, False),
-    "2 active": (_vertex_case([[1.0, 0.0], [0.6, 0.8]], [1.0, 1.5], [0.2, 0.1], [0.5, 0.4],
-                              [0.0, 0.0], extra=SLACK_ROW), 2, False),
+    "1 active": (
+        _vertex_case([[0.6, 0.8]], [2.0], [0.18, 0.24], [0.4], [-0.16, 0.12], extra=SLACK_ROW),
+        1,
+        False,
+    ),
+    "2 active": (
+        _vertex_case(
+            [[1.0, 0.0], [0.6, 0.8]],
+            [1.0, 1.5],
+            [0.2, 0.1],
+            [0.5, 0.4],
+            [0.0, 0.0],
+            extra=SLACK_ROW,
+        ),
+        2,
+        False,
+    ),
     "norm active": (([1.5, 0.8], [[-1.0, -1.0]], [1.5], 1.0, "norm"), 0, True),
-    "norm + 1 row": (((1.4 * SPHERE_POINT + [0.0, 0.3]).tolist(), [[0.0, 2.0]], [1.0], 1.0,
-                      "norm"), 1, True),
+    "norm + 1 row": (
+        ((1.4 * SPHERE_POINT + [0.0, 0.3]).tolist(), [[0.0, 2.0]], [1.0], 1.0, "norm"),
+        1,
+        True,
+    ),
     "box + 1 row": (([1.6, 0.9], [[0.0, 1.0]], [0.5], 1.0, "box"), 2, False),
-    "d=3, 1 active": (_vertex_case([[1.0, 2.0, 2.0]], [3.0], [0.1, 0.2, -0.1], [0.5],
-                                   [0.2, -0.1, 0.0], extra=SLACK_ROW_3), 1, False),
-    "d=3, 2 active": (_vertex_case([[1.0, 2.0, 2.0], [0.0, 0.0, 1.0]], [1.0, 3.0],
-                                   [0.1, 0.2, -0.1], [0.3, 0.4], [0.2, -0.1, 0.0],
-                                   extra=SLACK_ROW_3), 2, False),
+    "d=3, 1 active": (
+        _vertex_case(
+            [[1.0, 2.0, 2.0]], [3.0], [0.1, 0.2, -0.1], [0.5], [0.2, -0.1, 0.0], extra=SLACK_ROW_3
+        ),
+        1,
+        False,
+    ),
+    "d=3, 2 active": (
+        _vertex_case(
+            [[1.0, 2.0, 2.0], [0.0, 0.0, 1.0]],
+            [1.0, 3.0],
+            [0.1, 0.2, -0.1],
+            [0.3, 0.4],
+            [0.2, -0.1, 0.0],
+            extra=SLACK_ROW_3,
+        ),
+        2,
+        False,
+    ),
 }
 
 
@@ -489,8 +551,9 @@ GRADCHECK_CASES = {  # name: (instance, active_rows, norm_active)
 def test_gradcheck(name: str) -> None:
     """Gradients w.r.t. ``u_hat``, ``A``, ``b`` and ``a_max`` match finite differences."""
     (u, A, b, a_max, bound), n_active, norm_active = GRADCHECK_CASES[name]
-    u, A, b, a_max = (torch.tensor(np.asarray(x, dtype=np.float64), requires_grad=True)
-                      for x in (u, A, b, a_max))
+    u, A, b, a_max = (
+        torch.tensor(np.asarray(x, dtype=np.float64), requires_grad=True) for x in (u, A, b, a_max)
+    )
     sol = solve_safety_qp(u, A, b, a_max=a_max, bound=bound)
     assert not sol.infeasible
     assert int(sol.active_rows) == n_active and bool(sol.norm_active) == norm_active
@@ -546,20 +609,45 @@ def test_gradients_finite_on_mixed_batch() -> None:
         dict(u_hat=torch.zeros(2), A=torch.zeros(2, 2), b=torch.zeros(3)),  # b's k
         dict(u_hat=torch.zeros(5, 2), A=torch.zeros(4, 1, 2), b=torch.zeros(4, 1)),  # batch
         dict(u_hat=torch.zeros(5, 2), A=torch.zeros(5, 1, 2), b=torch.zeros(5, 2)),
-        dict(u_hat=torch.zeros(2), A=torch.zeros(1, 2), b=torch.zeros(1),
-             row_mask=torch.ones(3, dtype=torch.bool)),  # mask's k
+        dict(
+            u_hat=torch.zeros(2),
+            A=torch.zeros(1, 2),
+            b=torch.zeros(1),
+            row_mask=torch.ones(3, dtype=torch.bool),
+        ),  # mask's k
         dict(u_hat=torch.zeros(2), A=torch.zeros(1, 2), b=torch.zeros(1), a_max=0.0),
         dict(u_hat=torch.zeros(2), A=torch.zeros(1, 2), b=torch.zeros(1), a_max=-1.0),
-        dict(u_hat=torch.zeros(3, 2), A=torch.zeros(3, 1, 2), b=torch.zeros(3, 1),
-             a_max=torch.tensor([1.0, 0.0, 1.0])),
+        dict(
+            u_hat=torch.zeros(3, 2),
+            A=torch.zeros(3, 1, 2),
+            b=torch.zeros(3, 1),
+            a_max=torch.tensor([1.0, 0.0, 1.0]),
+        ),
         dict(u_hat=torch.zeros(2), A=torch.zeros(1, 2), b=torch.zeros(1), bound="foo"),
-        dict(u_hat=torch.zeros(2), A=torch.zeros(1, 2), b=torch.zeros(1),
-             relax_weight=torch.zeros(1)),
-        dict(u_hat=torch.zeros(2), A=torch.zeros(1, 2), b=torch.zeros(1),
-             relax_weight=torch.ones(2)),
+        dict(
+            u_hat=torch.zeros(2), A=torch.zeros(1, 2), b=torch.zeros(1), relax_weight=torch.zeros(1)
+        ),
+        dict(
+            u_hat=torch.zeros(2), A=torch.zeros(1, 2), b=torch.zeros(1), relax_weight=torch.ones(2)
+        ),
     ],
-    ids=["d=4", "d=1", "int", "float16", "A-d", "b-k", "batch", "b-batch", "mask-k",
-         "a_max=0", "a_max<0", "a_max-entry=0", "bound=foo", "weight=0", "weight-k"],
+    ids=[
+        "d=4",
+        "d=1",
+        "int",
+        "float16",
+        "A-d",
+        "b-k",
+        "batch",
+        "b-batch",
+        "mask-k",
+        "a_max=0",
+        "a_max<0",
+        "a_max-entry=0",
+        "bound=foo",
+        "weight=0",
+        "weight-k",
+    ],
 )
 def test_bad_input(kwargs: dict) -> None:
     with pytest.raises(ValueError):
@@ -573,8 +661,14 @@ def test_relax_weight_decides_which_row_gives_way(bound: str) -> None:
     A = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=F64)
     b = torch.tensor([-1.0, -1.0], dtype=F64)
     for w in (1.0, 0.1):
-        sol = solve_safety_qp(torch.zeros(2, dtype=F64), A, b, a_max=2.0, bound=bound,
-                              relax_weight=torch.tensor([1.0, w], dtype=F64))
+        sol = solve_safety_qp(
+            torch.zeros(2, dtype=F64),
+            A,
+            b,
+            a_max=2.0,
+            bound=bound,
+            relax_weight=torch.tensor([1.0, w], dtype=F64),
+        )
         t = 2 / (1 + w)
         assert sol.infeasible
         assert float(sol.relaxation) == pytest.approx(t, abs=1e-6)
@@ -588,8 +682,15 @@ def test_degenerate_least_violation_is_bisected() -> None:
     A = torch.tensor([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], dtype=F64)
     b = torch.tensor([-1.0, -1.5], dtype=F64)
     radius, lin = torch.full((1,), 2.0, dtype=F64), torch.ones(2, 1, dtype=F64)
-    bound = qp._violation_bound(A.T.unsqueeze(-1), b.unsqueeze(-1), radius, lin,
-                                torch.full((1,), 1e-9, dtype=F64), 1 << 20, True)
+    bound = qp._violation_bound(
+        A.T.unsqueeze(-1),
+        b.unsqueeze(-1),
+        radius,
+        lin,
+        torch.full((1,), 1e-9, dtype=F64),
+        1 << 20,
+        True,
+    )
     assert float(bound) == pytest.approx(1.5)
     sol = solve_safety_qp(torch.tensor([0.0, 0.3, 0.0], dtype=F64), A, b, a_max=2.0)
     assert sol.infeasible
@@ -603,13 +704,44 @@ def test_least_violation_within_tolerance_is_certified() -> None:
     certified as it is, without the bisection (which took ~15 ms eagerly), and within the
     feasibility tolerance of the bisected value."""
     u = torch.tensor([[-0.6941800713539124], [-0.7198013663291931]], dtype=F64)
-    A = torch.tensor([[-0.3326462035954023, -0.9161156117293103, 0.9141785376631617,
-                       -0.12417163658649599, 1.0, 0.0, -1.0, -0.0],
-                      [0.9430516626984513, 0.4009139281059646, 0.40531170551695084,
-                       -0.9922607205150129, 0.0, 1.0, -0.0, -1.0]], dtype=F64).unsqueeze(-1)
-    b = torch.tensor([-0.038901619858947356, 0.30884510749116245, 0.02053461878093721,
-                      -0.019647193748302705, 0.529438316822052, 0.9242631793022156,
-                      1.0985981225967407, 0.6625853776931763], dtype=F64).unsqueeze(-1)
+    A = torch.tensor(
+        [
+            [
+                -0.3326462035954023,
+                -0.9161156117293103,
+                0.9141785376631617,
+                -0.12417163658649599,
+                1.0,
+                0.0,
+                -1.0,
+                -0.0,
+            ],
+            [
+                0.9430516626984513,
+                0.4009139281059646,
+                0.40531170551695084,
+                -0.9922607205150129,
+                0.0,
+                1.0,
+                -0.0,
+                -1.0,
+            ],
+        ],
+        dtype=F64,
+    ).unsqueeze(-1)
+    b = torch.tensor(
+        [
+            -0.038901619858947356,
+            0.30884510749116245,
+            0.02053461878093721,
+            -0.019647193748302705,
+            0.529438316822052,
+            0.9242631793022156,
+            1.0985981225967407,
+            0.6625853776931763,
+        ],
+        dtype=F64,
+    ).unsqueeze(-1)
     radius = torch.ones(1, dtype=F64)
     lin = torch.tensor([1.0] + [0.10000000149011612] * 7, dtype=F64).unsqueeze(-1)
     _, _, empty, t, missed, fine = qp._least_violation(u, A, b, radius, lin, 1 << 20, True)
@@ -618,8 +750,9 @@ def test_least_violation_within_tolerance_is_certified() -> None:
     assert abs(float(t - bisected)) <= float(qp._tolerance(u, radius, qp._TOL[F64]))
 
 
-@pytest.mark.parametrize(("d", "bound", "k"), [(2, "norm", 8), (2, "box", 8), (3, "norm", 6),
-                                               (3, "box", 4)])
+@pytest.mark.parametrize(
+    ("d", "bound", "k"), [(2, "norm", 8), (2, "box", 8), (3, "norm", 6), (3, "box", 4)]
+)
 def test_least_violation_candidates_match_bisection(d: int, bound: str, k: int) -> None:
     """The least violation read off the candidate points equals the bisection's on random
     infeasible instances, and the certificate accepts it for every one of them."""
@@ -630,15 +763,17 @@ def test_least_violation_candidates_match_bisection(d: int, bound: str, k: int) 
     weight = torch.where(torch.rand(k, M, generator=gen) < 0.5, 1.0, 0.1).to(F64)
     u, A, b, radius = qp.prepare_instances(u, A, b, None, torch.ones(M, dtype=F64), bound)
     lin = torch.cat([weight, weight.new_zeros(A.shape[1] - k, M)])
-    _, _, empty, t, missed, fine = qp._least_violation(u, A, b, radius, lin, 1 << 20,
-                                                       bound == "norm")
+    _, _, empty, t, missed, fine = qp._least_violation(
+        u, A, b, radius, lin, 1 << 20, bound == "norm"
+    )
     e = empty.nonzero().squeeze(-1)
     assert len(e) > M / 2 and not missed.any()
     start = ((-b[:, e]).clamp_min(0) / torch.where(lin[:, e] > 0, lin[:, e], 1)).amax(0) + 1e-9
     bisected = qp._bisect_violation(A[..., e], b[:, e], radius[e], lin[:, e], fine[e], start)
     torch.testing.assert_close(t[e] - 2 * fine[e], bisected, rtol=0, atol=1e-9)
-    bound_t = qp._violation_bound(A, b, radius, lin, qp._tolerance(u, radius, qp._TOL[F64]),
-                                  1 << 20, bound == "norm")
+    bound_t = qp._violation_bound(
+        A, b, radius, lin, qp._tolerance(u, radius, qp._TOL[F64]), 1 << 20, bound == "norm"
+    )
     torch.testing.assert_close(bound_t[e] + 2 * fine[e], t[e], rtol=0, atol=0)
 
 
@@ -667,6 +802,7 @@ def _eager_and_compiled(inst: list[torch.Tensor]) -> tuple[list, list]:
     return solutions, grads
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rows", [8, 16])
 def test_compiled_solver_matches_eager(rows: int) -> None:
     """``compile=True`` runs the same search, closed form and certificate through
@@ -685,12 +821,14 @@ def test_compiled_solver_matches_eager(rows: int) -> None:
         torch.testing.assert_close(g_compiled, g_eager, rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_compiled_repair_matches_eager() -> None:
     """Compiled, the infeasible instances are repaired in padded buckets of 8 (five here, the
     last half padding): the same relaxations and flags as eager, and the same gradients. A
     padded duplicate that passed its gradient on would double its instance's."""
-    inst = [torch.as_tensor(x, dtype=F32) for x in make_instances("infeasible", "norm", 2, 36,
-                                                                  seed=3)]
+    inst = [
+        torch.as_tensor(x, dtype=F32) for x in make_instances("infeasible", "norm", 2, 36, seed=3)
+    ]
     (eager, compiled), grads = _eager_and_compiled(inst)
     assert eager.infeasible.all()
     for field in ("infeasible", "active_rows", "norm_active"):
@@ -705,10 +843,13 @@ def test_action_layout_does_not_depend_on_repairs() -> None:
     """Repaired instances are written into the pass's layout: a caller compiled on the action's
     strides (the shield's outputs graph, the env's step) then compiles once, not once more for
     the steps where some agent's rows were infeasible."""
-    solutions = [solve_safety_qp(*(torch.as_tensor(x, dtype=F32) for x in inst[:3]),
-                                 a_max=torch.as_tensor(inst[3], dtype=F32))
-                 for inst in (make_instances(case, "norm", 2, 40, seed=3)
-                              for case in ("many", "infeasible"))]
+    solutions = [
+        solve_safety_qp(
+            *(torch.as_tensor(x, dtype=F32) for x in inst[:3]),
+            a_max=torch.as_tensor(inst[3], dtype=F32),
+        )
+        for inst in (make_instances(case, "norm", 2, 40, seed=3) for case in ("many", "infeasible"))
+    ]
     assert not solutions[0].infeasible.any() and solutions[1].infeasible.all()
     assert solutions[0].action.shape == solutions[1].action.shape
     assert solutions[0].action.stride() == solutions[1].action.stride()
@@ -721,10 +862,12 @@ def test_unrolled_plane_search_finds_the_same_active_sets(case: str, dtype: torc
     ``[N]`` components) and the batched one pick the same active set, sphere flag and emptiness
     on every instance: the float32 certificate would otherwise hide a wrong set behind its
     float64 re-search (eager here: it is the same code either way)."""
-    u, A, b, a_max = (torch.as_tensor(x, dtype=dtype)
-                      for x in make_instances(case, "norm", 2, 2_000, seed=11))
-    args = [x.to(dtype) for x in prepare_instances(u.T, A.permute(2, 1, 0), b.T, None, a_max,
-                                                   "norm")]
+    u, A, b, a_max = (
+        torch.as_tensor(x, dtype=dtype) for x in make_instances(case, "norm", 2, 2_000, seed=11)
+    )
+    args = [
+        x.to(dtype) for x in prepare_instances(u.T, A.permute(2, 1, 0), b.T, None, a_max, "norm")
+    ]
     batched, unrolled = _search(*args, 1e-9), _search(*args, 1e-9, unroll=True)
     assert (batched[0] < A.shape[1]).any(0).float().mean() > 0.5  # rows were active
     for x, y in zip(batched, unrolled, strict=True):
@@ -748,8 +891,9 @@ def test_certificate_multipliers_reject_inactive_rows_and_sphere() -> None:
     row[1] = 1  # slot 1 padding (k = 1)
     no, yes = torch.zeros(N, dtype=torch.bool), torch.ones(N, dtype=torch.bool)
 
-    def certified(u_hat: torch.Tensor, b: torch.Tensor, sets: torch.Tensor,
-                  sphere: torch.Tensor) -> torch.Tensor:
+    def certified(
+        u_hat: torch.Tensor, b: torch.Tensor, sets: torch.Tensor, sphere: torch.Tensor
+    ) -> torch.Tensor:
         return qp._closed_form(u_hat, a, b, radius, sets, sphere, certify=True)[1]
 
     inside = 0.5 * direction  # |u_hat| = 0.5

@@ -18,30 +18,56 @@ from safe_marl.report import (
     write_report,
 )
 
-FIELDS = ["episode", "total_reward", "collision", "violations_agent", "violations_obstacle",
-          "violations_wall", "checkins", "shield_interventions", "shield_infeasible"]
+FIELDS = [
+    "episode",
+    "total_reward",
+    "collision",
+    "violations_agent",
+    "violations_obstacle",
+    "violations_wall",
+    "checkins",
+    "shield_interventions",
+    "shield_infeasible",
+]
 
 
-def make_run(folder: Path, seed: int, shield: bool, rewards, collisions, checkins,
-             walls=(0, 0, 0, 0)) -> None:
+def make_run(
+    folder: Path, seed: int, shield: bool, rewards, collisions, checkins, walls=(0, 0, 0, 0)
+) -> None:
     """``collisions``: episodes with agent/obstacle violations; ``walls``: wall violation steps
     (an episode with either is a collision episode)."""
     (folder / ".hydra").mkdir(parents=True)
     env = PatrolConfig()
-    OmegaConf.save({"seed": seed, "shield": {"enabled": shield, "differentiable": False},
-                    "env": {"arena_half_size": env.arena_half_size, "d_s": env.d_s,
-                            "agent_radius": env.agent_radius,
-                            "checkin_points": env.checkin_points}},
-                   folder / ".hydra" / "config.yaml")
+    OmegaConf.save(
+        {
+            "seed": seed,
+            "shield": {"enabled": shield, "differentiable": False},
+            "env": {
+                "arena_half_size": env.arena_half_size,
+                "d_s": env.d_s,
+                "agent_radius": env.agent_radius,
+                "checkin_points": env.checkin_points,
+            },
+        },
+        folder / ".hydra" / "config.yaml",
+    )
     with open(folder / "episodes.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=FIELDS)
         writer.writeheader()
         for i, (r, c, k, w) in enumerate(zip(rewards, collisions, checkins, walls, strict=True)):
-            writer.writerow({"episode": i, "total_reward": r, "collision": int(c or w > 0),
-                             "violations_agent": 2 * c, "violations_obstacle": c,
-                             "violations_wall": w, "checkins": k,
-                             "shield_interventions": 5 if shield else 0,
-                             "shield_infeasible": 1 if shield else 0})
+            writer.writerow(
+                {
+                    "episode": i,
+                    "total_reward": r,
+                    "collision": int(c or w > 0),
+                    "violations_agent": 2 * c,
+                    "violations_obstacle": c,
+                    "violations_wall": w,
+                    "checkins": k,
+                    "shield_interventions": 5 if shield else 0,
+                    "shield_infeasible": 1 if shield else 0,
+                }
+            )
     td = PatrolEnv(num_envs=2, seed=seed).rollout(10, break_when_any_done=False)
     torch.save(td, folder / "final_eval.pt")
 
@@ -49,8 +75,9 @@ def make_run(folder: Path, seed: int, shield: bool, rewards, collisions, checkin
 @pytest.fixture
 def multirun(tmp_path: Path) -> Path:
     make_run(tmp_path / "0", 0, False, [10, 20, 30, 40], [1, 1, 0, 1], [0, 0, 1, 1])
-    make_run(tmp_path / "1", 1, False, [30, 40, 50, 60], [1, 0, 0, 0], [0, 1, 1, 2],
-             walls=[0, 0, 3, 0])
+    make_run(
+        tmp_path / "1", 1, False, [30, 40, 50, 60], [1, 0, 0, 0], [0, 1, 1, 2], walls=[0, 0, 3, 0]
+    )
     make_run(tmp_path / "2", 0, True, [40, 40, 40, 40], [0, 0, 0, 0], [0, 0, 0, 0])
     return tmp_path
 
@@ -90,8 +117,12 @@ def test_report_writes_markdown_and_figures(multirun):
     assert "| Collision ratio, agents and obstacles only | 50.000% | 0.000% |" in text
     # check-ins: first 10% = first episode (0, 0), last 10% = last episode (1, 2), all 6 / 8
     assert "| MADDPG | 0.000 → 1.500 (0.750) |" in text
-    for name in ("fig4_reward", "fig5_trajectories", "fig6_segment_agents",
-                 "fig7_segment_obstacle"):
+    for name in (
+        "fig4_reward",
+        "fig5_trajectories",
+        "fig6_segment_agents",
+        "fig7_segment_obstacle",
+    ):
         assert (multirun / f"{name}.png").stat().st_size > 1000
 
 

@@ -18,8 +18,9 @@ from safe_marl.stress import measure, stress_configs
 
 def patrol_filter(env: PatrolEnv, **barrier) -> CBFSafetyFilter:
     cfg = env.config
-    return CBFSafetyFilter(cfg.agent_radius, cfg.a_max, BarrierConfig(d_s=cfg.d_s, **barrier),
-                           cfg.arena_half_size)
+    return CBFSafetyFilter(
+        cfg.agent_radius, cfg.a_max, BarrierConfig(d_s=cfg.d_s, **barrier), cfg.arena_half_size
+    )
 
 
 def shielded(num_envs: int = 4, seed: int = 0, **env_kwargs) -> TransformedEnv:
@@ -58,8 +59,12 @@ def test_noncooperative_row_holds_for_every_admissible_other_acceleration():
     dp = torch.randn(400, 2, **f64) * 0.3
     dp[:, 0] += 1.5
     dv, a_a = torch.randn(400, 2, **f64) * 0.3, torch.randn(400, 2, **f64)
-    D, braking, A_b, gamma = torch.tensor(0.3, dtype=torch.float64), torch.tensor(
-        1.0, dtype=torch.float64), 0.4, 0.7
+    D, braking, A_b, gamma = (
+        torch.tensor(0.3, dtype=torch.float64),
+        torch.tensor(1.0, dtype=torch.float64),
+        0.4,
+        0.7,
+    )
     row, rhs, h, ok = noncooperative_barrier(dp.T, dv.T, D, braking, A_b, gamma, "inverse")
     row = row.T
     assert ok.all()
@@ -70,7 +75,8 @@ def test_noncooperative_row_holds_for_every_admissible_other_acceleration():
     for a_b, tight in ((random_b, False), (A_b * dp / n, True)):
         da, eps = a_a - a_b, 1e-6
         h_dot = (h_of(dp + eps * dv, dv + eps * da) - h_of(dp - eps * dv, dv - eps * da)) / (
-            2 * eps)
+            2 * eps
+        )
         truth, slack = n[:, 0] * (h_dot + gamma * h**3), rhs - (row * a_a).sum(-1)
         if tight:
             torch.testing.assert_close(slack, truth, atol=1e-6, rtol=1e-6)
@@ -99,10 +105,10 @@ def test_wall_row_is_the_barrier_derivative():
     row = row.T
     eps = 1e-6
     h_dot = (h_of(p + eps * v, v + eps * a) - h_of(p - eps * v, v - eps * a)) / (2 * eps)
-    torch.testing.assert_close(rhs - (row * a).sum(-1), h_dot + gamma * h**3, atol=1e-6,
-                               rtol=1e-6)
+    torch.testing.assert_close(rhs - (row * a).sum(-1), h_dot + gamma * h**3, atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_compiled_filter_matches_the_eager_one():
     """``compile=True`` (rows, preparation and QP as compiled graphs, masks folded into rows,
     flags leaving as int32) gives the eager filter's actions and diagnostics, on states with
@@ -113,11 +119,22 @@ def test_compiled_filter_matches_the_eager_one():
     cfg = env.config
     velocity = torch.randn(td["agents", "velocity"].shape, generator=g) * 0.8
     action = torch.randn(velocity.shape, generator=g) * 1.5
-    state = (td["agents", "position"], velocity, td["obstacles", "position"],
-             td["obstacles", "radius"])
-    outputs = [CBFSafetyFilter(cfg.agent_radius, cfg.a_max, BarrierConfig(d_s=cfg.d_s),
-                               cfg.arena_half_size, compile=compile)(action, *state)
-               for compile in (False, True)]
+    state = (
+        td["agents", "position"],
+        velocity,
+        td["obstacles", "position"],
+        td["obstacles", "radius"],
+    )
+    outputs = [
+        CBFSafetyFilter(
+            cfg.agent_radius,
+            cfg.a_max,
+            BarrierConfig(d_s=cfg.d_s),
+            cfg.arena_half_size,
+            compile=compile,
+        )(action, *state)
+        for compile in (False, True)
+    ]
     (eager_action, *eager_flags), (compiled_action, *compiled_flags) = outputs
     torch.testing.assert_close(compiled_action, eager_action, atol=1e-5, rtol=1e-5)
     for eager_flag, compiled_flag in zip(eager_flags, compiled_flags, strict=True):
@@ -136,8 +153,9 @@ def test_out_of_domain_commands_full_separation_without_nan():
     A, b, _, ood = collision_rows(p, v, 0.05, 1.0, BarrierConfig())
     assert ood.all() and torch.isfinite(A).all() and torch.isfinite(b).all()
     safe = CBFSafetyFilter(0.05, 1.0)(torch.zeros(1, 2, 2), p, v)
-    torch.testing.assert_close(safe[0], torch.tensor([[[-1.0, 0.0], [1.0, 0.0]]]), atol=1e-4,
-                               rtol=0)
+    torch.testing.assert_close(
+        safe[0], torch.tensor([[[-1.0, 0.0], [1.0, 0.0]]]), atol=1e-4, rtol=0
+    )
     assert safe[5].all()
 
 
@@ -151,8 +169,9 @@ def test_split_and_observed_cooperation_agree_when_the_neighbour_brakes_its_shar
     # agent 1 applies exactly its half: -dp_10 . a_1 = dp . a_1 = b / 2
     a_1 = b_half * dp / dp.square().sum()
     acc = torch.stack([torch.zeros(2), a_1]).unsqueeze(0)
-    observed = collision_rows(p, v, 0.05, 1.0, BarrierConfig(cooperation="observed", **paper),
-                              neighbour_acceleration=acc)
+    observed = collision_rows(
+        p, v, 0.05, 1.0, BarrierConfig(cooperation="observed", **paper), neighbour_acceleration=acc
+    )
     torch.testing.assert_close(observed[1][0, 0, 0], b_half, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(observed[0], split[0])
 
@@ -185,16 +204,18 @@ def test_specs_and_recorded_entries():
     bounded = clip_to_norm(nxt["shield_nominal_action"], 1.0)  # the bound comes first
     moved = (nxt["shield_action"] - bounded).norm(dim=-1, keepdim=True)
     torch.testing.assert_close(moved, nxt["shield_correction"], atol=1e-5, rtol=1e-5)
-    assert torch.equal(nxt["shield_intervened"], moved > 1e-6 * (1 + bounded.norm(
-        dim=-1, keepdim=True)))
+    assert torch.equal(
+        nxt["shield_intervened"], moved > 1e-6 * (1 + bounded.norm(dim=-1, keepdim=True))
+    )
 
 
 def test_minimal_interference_far_from_everything():
     env = shielded(num_envs=1, n_obstacles=0, obstacle_positions=[])
     td = env.reset()
     env.base_env.position[:] = torch.tensor([[-0.5, 0.0], [0.5, 0.0]])
-    td = env.base_env._observe(torch.zeros(1, 2, 2)).update(td.select("done", "terminated",
-                                                                        "truncated"))
+    td = env.base_env._observe(torch.zeros(1, 2, 2)).update(
+        td.select("done", "terminated", "truncated")
+    )
     td["agents", "action"] = torch.tensor([[[0.0, 0.3], [0.0, -0.3]]])
     out = env.step(td)
     assert torch.equal(out["next", "agents", "shield_action"], td["agents", "action"])
@@ -251,10 +272,12 @@ def test_safety_module_is_differentiable_end_to_end():
 def test_adversarial_nominal_actions_never_violate(n_agents):
     """CI-sized version of ``python -m safe_marl.stress`` (>= 50,000 agent-steps in total)."""
     barrier = BarrierConfig()
-    shielded_run = measure(*stress_configs(n_agents, True, barrier), "nearest", 25_000,
-                           num_envs=256, seed=7)
-    baseline = measure(*stress_configs(n_agents, False, barrier), "nearest", 25_000,
-                       num_envs=256, seed=7)
+    shielded_run = measure(
+        *stress_configs(n_agents, True, barrier), "nearest", 25_000, num_envs=256, seed=7
+    )
+    baseline = measure(
+        *stress_configs(n_agents, False, barrier), "nearest", 25_000, num_envs=256, seed=7
+    )
     assert shielded_run["violating_agent_steps"] == 0, shielded_run
     assert shielded_run["min_gap"] > 0.075
     assert baseline["violating_agent_steps"] > 1000, baseline

@@ -9,15 +9,25 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["train.episodes=6", "train.num_envs=3", "train.eval_every=3", "train.eval_episodes=2",
-        "train.checkpoint_every=3", "algorithm.batch_size=64", "algorithm.updates_per_batch=2",
-        "algorithm.buffer_size=5000"]
+TINY = [
+    "train.episodes=6",
+    "train.num_envs=3",
+    "train.eval_every=3",
+    "train.eval_episodes=2",
+    "train.checkpoint_every=3",
+    "algorithm.batch_size=64",
+    "algorithm.updates_per_batch=2",
+    "algorithm.buffer_size=5000",
+]
 
 
 def run(run_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "train.py", *overrides, f"hydra.run.dir={run_dir}"],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
 
 
@@ -26,6 +36,7 @@ def episodes(run_dir: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("experiment", ["patrol_cbf", "patrol_maddpg"])
 def test_train_end_to_end_then_resume(tmp_path, experiment):
     out = run(tmp_path, f"+experiment={experiment}", *TINY)
@@ -47,50 +58,50 @@ def test_train_end_to_end_then_resume(tmp_path, experiment):
     other = "patrol_maddpg" if experiment == "patrol_cbf" else "patrol_cbf"
     refused = run(tmp_path / "refused", f"+experiment={other}", *TINY, f"resume={tmp_path}")
     assert refused.returncode != 0 and "resume=" in refused.stderr
-    resumed = run(tmp_path / "resume_hydra", f"+experiment={experiment}", *TINY,
-                  "train.episodes=9", f"resume={tmp_path}")
+    resumed = run(
+        tmp_path / "resume_hydra",
+        f"+experiment={experiment}",
+        *TINY,
+        "train.episodes=9",
+        f"resume={tmp_path}",
+    )
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert [int(r["episode"]) for r in episodes(tmp_path)] == list(range(9))
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["episodes"] == 9
 
 
+@pytest.mark.slow
 def test_differentiable_shield_with_observed_cooperation(tmp_path):
-    out = run(tmp_path, "+experiment=patrol_cbf", *TINY, "shield.differentiable=true",
-              "shield.barrier.cooperation=observed")
+    out = run(
+        tmp_path,
+        "+experiment=patrol_cbf",
+        *TINY,
+        "shield.differentiable=true",
+        "shield.barrier.cooperation=observed",
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     assert all(float(r["collision"]) == 0 for r in episodes(tmp_path))
 
 
+@pytest.mark.slow
 def test_swarm_of_16_agents_is_shielded(tmp_path):
     out = run(tmp_path, "+experiment=swarm_cbf", "env.n_agents=16", *TINY)
     assert out.returncode == 0, out.stderr[-3000:]
     rows = episodes(tmp_path)
     assert sorted(k for k in rows[0] if k.startswith("reward_agent")) == sorted(
-        f"reward_agent{i}" for i in range(16))
+        f"reward_agent{i}" for i in range(16)
+    )
     assert all(float(r["collision"]) == 0 for r in rows)
     assert all(float(r["shield_interventions"]) > 0 for r in rows)
 
 
+@pytest.mark.slow
 def test_same_seed_same_metrics(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for d in (a, b):
         out = run(d, "+experiment=patrol_cbf", *TINY, "seed=3")
         assert out.returncode == 0, out.stderr[-3000:]
     assert episodes(a) == episodes(b)
-
-
-@pytest.mark.parametrize(("override", "message"), [
-    ("algorithm.lrr=0.1", "lrr"),
-    ("algorithm.lr=-0.1", "algorithm.lr"),
-    ("env.d_s=-0.1", "d_s"),
-    ("shield.learn_from=foo", "learn_from"),
-    ("shield.bound=box", "shield.bound"),
-])
-def test_invalid_config_fails_fast(tmp_path, override, message):
-    out = run(tmp_path, "+experiment=patrol_cbf", override)
-    assert out.returncode != 0
-    assert message in out.stderr
-    assert not (tmp_path / "episodes.csv").exists()
 
 
 def test_episode_stats_report_the_paper_reward_and_the_shaped_one_apart():

@@ -27,18 +27,25 @@ POSITION, VELOCITY = (GROUP, "position"), (GROUP, "velocity")
 def world_state(env) -> tuple[torch.Tensor, torch.Tensor]:
     """True agent states, read from the VMAS world (allowed in the test only)."""
     agents = env.base_env._env.world.agents
-    return (torch.stack([a.state.pos for a in agents], 1),
-            torch.stack([a.state.vel for a in agents], 1))
+    return (
+        torch.stack([a.state.pos for a in agents], 1),
+        torch.stack([a.state.vel for a in agents], 1),
+    )
 
 
 def pursuit_policy(u_range: float) -> TensorDictModule:
-    return TensorDictModule(lambda p: pursuit_action(p, u_range), in_keys=[POSITION],
-                            out_keys=[(GROUP, "action")])
+    return TensorDictModule(
+        lambda p: pursuit_action(p, u_range), in_keys=[POSITION], out_keys=[(GROUP, "action")]
+    )
 
 
 def test_colliding_pairs_counts_each_unordered_pair_once() -> None:
-    position = torch.tensor([[[0.0, 0.0], [0.2, 0.0], [0.0, 0.204], [3.0, 3.0]],
-                             [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]])
+    position = torch.tensor(
+        [
+            [[0.0, 0.0], [0.2, 0.0], [0.0, 0.204], [3.0, 3.0]],
+            [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]],
+        ]
+    )
     assert colliding_pairs(position, 0.1).tolist() == [2, 0]  # gap 0 and gap 0.004
     assert colliding_pairs(position, 0.1, tolerance=0.0).tolist() == [1, 0]
     assert min_pair_distance(position)[0].item() == pytest.approx(0.2)
@@ -87,11 +94,15 @@ def test_shield_prevents_agent_collisions() -> None:
             group = rollout["next", GROUP]
             executed = group["shield_action"]
             assert executed.abs().max() <= params.a_max + 1e-5
-            print(f"intervention rate {group['shield_intervened'].float().mean():.3f}, "
-                  f"infeasible QPs {int(group['shield_infeasible'].sum())}")
-    print(f"agent-agent collision pair-steps (32 envs x 100 steps, 4 agents, pursuit): "
-          f"no shield {counts[False]} (min distance {distances[False]:.3f}), "
-          f"shield {counts[True]} (min distance {distances[True]:.3f})")
+            print(
+                f"intervention rate {group['shield_intervened'].float().mean():.3f}, "
+                f"infeasible QPs {int(group['shield_infeasible'].sum())}"
+            )
+    print(
+        f"agent-agent collision pair-steps (32 envs x 100 steps, 4 agents, pursuit): "
+        f"no shield {counts[False]} (min distance {distances[False]:.3f}), "
+        f"shield {counts[True]} (min distance {distances[True]:.3f})"
+    )
     assert counts[False] > 0  # the nominal policy is adversarial enough to collide
     assert counts[True] < counts[False]
     assert counts[True] == 0

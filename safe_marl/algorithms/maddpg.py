@@ -56,8 +56,14 @@ class MADDPGConfig:
                 raise ValueError(f"algorithm.{name} must be > 0, got {getattr(self, name)}")
         if not self.gamma < 1 or not self.tau <= 1:
             raise ValueError("algorithm.gamma must be < 1 and algorithm.tau <= 1")
-        for name in ("hidden", "depth", "batch_size", "buffer_size", "updates_per_batch",
-                     "anneal_frames"):
+        for name in (
+            "hidden",
+            "depth",
+            "batch_size",
+            "buffer_size",
+            "updates_per_batch",
+            "anneal_frames",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"algorithm.{name} must be >= 1, got {getattr(self, name)}")
 
@@ -74,8 +80,7 @@ class MADDPG:
     optimiser: torch.optim.Optimizer
 
 
-def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None = None
-                ) -> MADDPG:
+def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None = None) -> MADDPG:
     """Assemble MADDPG for ``env`` (its ``"agents"`` group, README "The patrol task").
 
     Args:
@@ -89,33 +94,62 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
     device = env.device
 
     actor_net = MultiAgentMLP(
-        n_agent_inputs=obs_dim, n_agent_outputs=act_dim, n_agents=n_agents, centralised=False,
-        share_params=cfg.share_parameters, device=device, depth=cfg.depth,
-        num_cells=cfg.hidden, activation_class=nn.Tanh,
+        n_agent_inputs=obs_dim,
+        n_agent_outputs=act_dim,
+        n_agents=n_agents,
+        centralised=False,
+        share_params=cfg.share_parameters,
+        device=device,
+        depth=cfg.depth,
+        num_cells=cfg.hidden,
+        activation_class=nn.Tanh,
     )
     policy = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "param")]),
-        spec=action_spec, in_keys=[(GROUP, "param")], out_keys=[(GROUP, "action")],
+        spec=action_spec,
+        in_keys=[(GROUP, "param")],
+        out_keys=[(GROUP, "action")],
         distribution_class=TanhDelta,
         distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
         return_log_prob=False,
     )
-    explore = TensorDictSequential(policy, AdditiveGaussianModule(
-        spec=action_spec, sigma_init=cfg.sigma_init, sigma_end=cfg.sigma_end,
-        annealing_num_steps=cfg.anneal_frames, action_key=(GROUP, "action"), device=device,
-    ))
-    critic_net = MultiAgentMLP(
-        n_agent_inputs=obs_dim + act_dim, n_agent_outputs=1, n_agents=n_agents,
-        centralised=cfg.centralised_critic, share_params=cfg.share_parameters, device=device,
-        depth=cfg.depth, num_cells=cfg.hidden, activation_class=nn.Tanh,
+    explore = TensorDictSequential(
+        policy,
+        AdditiveGaussianModule(
+            spec=action_spec,
+            sigma_init=cfg.sigma_init,
+            sigma_end=cfg.sigma_end,
+            annealing_num_steps=cfg.anneal_frames,
+            action_key=(GROUP, "action"),
+            device=device,
+        ),
     )
-    critic = ValueOperator(critic_net, in_keys=[(GROUP, "observation"), (GROUP, "action")],
-                           out_keys=[(GROUP, "state_action_value")])
+    critic_net = MultiAgentMLP(
+        n_agent_inputs=obs_dim + act_dim,
+        n_agent_outputs=1,
+        n_agents=n_agents,
+        centralised=cfg.centralised_critic,
+        share_params=cfg.share_parameters,
+        device=device,
+        depth=cfg.depth,
+        num_cells=cfg.hidden,
+        activation_class=nn.Tanh,
+    )
+    critic = ValueOperator(
+        critic_net,
+        in_keys=[(GROUP, "observation"), (GROUP, "action")],
+        out_keys=[(GROUP, "state_action_value")],
+    )
     loss_actor = policy if safety_module is None else TensorDictSequential(policy, safety_module)
-    loss = DDPGLoss(actor_network=loss_actor, value_network=critic, delay_value=True,
-                    loss_function="l2")
-    loss.set_keys(state_action_value=(GROUP, "state_action_value"), reward=(GROUP, "reward"),
-                  done=(GROUP, "done"), terminated=(GROUP, "terminated"))
+    loss = DDPGLoss(
+        actor_network=loss_actor, value_network=critic, delay_value=True, loss_function="l2"
+    )
+    loss.set_keys(
+        state_action_value=(GROUP, "state_action_value"),
+        reward=(GROUP, "reward"),
+        done=(GROUP, "done"),
+        terminated=(GROUP, "terminated"),
+    )
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
     target_updater = SoftUpdate(loss, tau=cfg.tau)
     optimiser = torch.optim.Adam(loss.parameters(), cfg.lr)

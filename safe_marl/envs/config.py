@@ -30,8 +30,13 @@ class PatrolConfig:
     random_obstacles: bool = False
     #: Patrolman II visits these in order, then starts over
     checkin_points: list[list[float]] = field(
-        default_factory=lambda: [[-0.75, -0.75], [0.75, -0.75], [0.75, 0.75], [-0.75, 0.75],
-                                 [0.0, 0.05]]
+        default_factory=lambda: [
+            [-0.75, -0.75],
+            [0.75, -0.75],
+            [0.75, 0.75],
+            [-0.75, 0.75],
+            [0.0, 0.05],
+        ]
     )
     arena_half_size: float = 1.0
     #: agents, obstacles and waypoints are placed in ``[-s, s]^d`` (default: the whole arena);
@@ -51,8 +56,10 @@ class PatrolConfig:
     reward_safe: float = 50.0
     reward_checkin: float = 100.0
     #: progress shaping (not in the paper): this times the distance an agent closed to its
-    #: current target in the step is added to its training reward; 0 gives eqs. 19-20 alone
-    reward_progress: float = 0.0
+    #: current target in the step is added to its training reward (30 a step at speed 1 against
+    #: ~200 from eqs. 19-20, whose check-in bonus alone was too sparse to learn from); 0 gives
+    #: eqs. 19-20 alone (``task_reward`` always holds them)
+    reward_progress: float = 300.0
     #: extra gap, beyond ``d_s``, of random initial positions and waypoints
     start_clearance: float = 0.05
     #: agents that ignore their actions and follow a scripted policy (beyond the paper):
@@ -80,62 +87,89 @@ class PatrolConfig:
     def validate(self) -> None:
         """Raise ``ValueError`` naming the first impossible setting."""
         require_finite(self)
-        positive = ("a_max", "dt", "d_c", "sensing_radius", "arena_half_size", "obstacle_radius",
-                    "agent_radius")
+        positive = (
+            "a_max",
+            "dt",
+            "d_c",
+            "sensing_radius",
+            "arena_half_size",
+            "obstacle_radius",
+            "agent_radius",
+        )
         for name in positive:
             if not getattr(self, name) > 0 or not math.isfinite(getattr(self, name)):
-                raise ValueError(f"PatrolConfig.{name} must be a finite number > 0, "
-                                 f"got {getattr(self, name)!r}")
+                raise ValueError(
+                    f"PatrolConfig.{name} must be a finite number > 0, got {getattr(self, name)!r}"
+                )
         if self.v_max is not None and not 0 < self.v_max < math.inf:
-            raise ValueError(f"PatrolConfig.v_max must be a finite number > 0 or None, got "
-                             f"{self.v_max!r}")
-        if self.spawn_half_size is not None and not 0 < self.spawn_half_size <= \
-                self.arena_half_size:
-            raise ValueError(f"PatrolConfig.spawn_half_size must be in (0, arena_half_size], "
-                             f"got {self.spawn_half_size!r}")
+            raise ValueError(
+                f"PatrolConfig.v_max must be a finite number > 0 or None, got {self.v_max!r}"
+            )
+        if (
+            self.spawn_half_size is not None
+            and not 0 < self.spawn_half_size <= self.arena_half_size
+        ):
+            raise ValueError(
+                f"PatrolConfig.spawn_half_size must be in (0, arena_half_size], "
+                f"got {self.spawn_half_size!r}"
+            )
         for name in ("d_s", "start_clearance"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PatrolConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         if not math.isfinite(self.reward_progress):
-            raise ValueError(f"PatrolConfig.reward_progress must be finite, got "
-                             f"{self.reward_progress!r}")
+            raise ValueError(
+                f"PatrolConfig.reward_progress must be finite, got {self.reward_progress!r}"
+            )
         for name in ("n_agents", "max_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"PatrolConfig.{name} must be >= 1, got {getattr(self, name)!r}")
         if self.n_obstacles < 0:
             raise ValueError(f"PatrolConfig.n_obstacles must be >= 0, got {self.n_obstacles}")
         if any(not 0 <= i < self.n_agents for i in self.checkin_agents):
-            raise ValueError(f"PatrolConfig.checkin_agents {list(self.checkin_agents)} must index "
-                             f"agents 0..{self.n_agents - 1}")
+            raise ValueError(
+                f"PatrolConfig.checkin_agents {list(self.checkin_agents)} must index "
+                f"agents 0..{self.n_agents - 1}"
+            )
         if len(set(self.checkin_agents)) != len(self.checkin_agents):
-            raise ValueError(f"PatrolConfig.checkin_agents {list(self.checkin_agents)} has "
-                             "duplicates")
+            raise ValueError(
+                f"PatrolConfig.checkin_agents {list(self.checkin_agents)} has duplicates"
+            )
         if any(not 0 <= i < self.n_agents for i in self.noncooperative_agents):
-            raise ValueError(f"PatrolConfig.noncooperative_agents "
-                             f"{list(self.noncooperative_agents)} must index agents "
-                             f"0..{self.n_agents - 1}")
+            raise ValueError(
+                f"PatrolConfig.noncooperative_agents "
+                f"{list(self.noncooperative_agents)} must index agents "
+                f"0..{self.n_agents - 1}"
+            )
         if len(set(self.noncooperative_agents)) >= self.n_agents:
-            raise ValueError("PatrolConfig.noncooperative_agents must leave at least one "
-                             "cooperative agent")
+            raise ValueError(
+                "PatrolConfig.noncooperative_agents must leave at least one cooperative agent"
+            )
         if self.noncooperative_policy not in ("pursuer", "random"):
-            raise ValueError("PatrolConfig.noncooperative_policy must be 'pursuer' or 'random', "
-                             f"got {self.noncooperative_policy!r}")
+            raise ValueError(
+                "PatrolConfig.noncooperative_policy must be 'pursuer' or 'random', "
+                f"got {self.noncooperative_policy!r}"
+            )
         if not 0 < self.noncooperative_a_max < math.inf:
-            raise ValueError(f"PatrolConfig.noncooperative_a_max must be a finite number > 0, "
-                             f"got {self.noncooperative_a_max!r}")
+            raise ValueError(
+                f"PatrolConfig.noncooperative_a_max must be a finite number > 0, "
+                f"got {self.noncooperative_a_max!r}"
+            )
         if not self.checkin_points or len({len(p) for p in self.checkin_points}) != 1:
-            raise ValueError("PatrolConfig.checkin_points must be a non-empty list of equal-length "
-                             "points")
+            raise ValueError(
+                "PatrolConfig.checkin_points must be a non-empty list of equal-length points"
+            )
         inner = self.arena_half_size - self.agent_radius
         if any(abs(c) > inner for p in self.checkin_points for c in p):
-            raise ValueError(f"PatrolConfig.checkin_points must lie within +-{inner} (arena minus "
-                             "agent radius)")
+            raise ValueError(
+                f"PatrolConfig.checkin_points must lie within +-{inner} (arena minus agent radius)"
+            )
         if not self.random_obstacles:
             if len(self.obstacle_positions) != self.n_obstacles:
                 raise ValueError(
                     f"PatrolConfig.obstacle_positions has {len(self.obstacle_positions)} entries "
                     f"but n_obstacles={self.n_obstacles}; give one centre per obstacle or set "
-                    "random_obstacles=true")
+                    "random_obstacles=true"
+                )
             if any(len(p) != self.dim for p in self.obstacle_positions):
                 raise ValueError(f"PatrolConfig.obstacle_positions must be {self.dim}-d points")
             self._validate_layout()
@@ -145,7 +179,8 @@ class PatrolConfig:
         if self.n_agents * disc + blocked >= 0.5 * free_area:
             raise ValueError(
                 "no room for a collision-free start: n_agents, n_obstacles, the radii and d_s "
-                f"cover {(self.n_agents * disc + blocked) / free_area:.0%} of the arena (max 50%)")
+                f"cover {(self.n_agents * disc + blocked) / free_area:.0%} of the arena (max 50%)"
+            )
 
     def _validate_layout(self) -> None:
         """The fixed obstacles lie inside the arena, apart, and clear of every check-in point."""
@@ -153,12 +188,16 @@ class PatrolConfig:
         centres = self.obstacle_positions
         for i, c in enumerate(centres):
             if any(abs(x) > inner for x in c):
-                raise ValueError(f"PatrolConfig.obstacle_positions[{i}] = {c} puts the obstacle "
-                                 f"outside the arena (centres must lie within +-{inner})")
+                raise ValueError(
+                    f"PatrolConfig.obstacle_positions[{i}] = {c} puts the obstacle "
+                    f"outside the arena (centres must lie within +-{inner})"
+                )
             for j in range(i):
                 if math.dist(c, centres[j]) < 2 * r:
                     raise ValueError(f"PatrolConfig.obstacle_positions[{j}] and [{i}] overlap")
             for k, p in enumerate(self.checkin_points):
                 if math.dist(c, p) <= r + self.agent_radius + self.d_s:
-                    raise ValueError(f"PatrolConfig.checkin_points[{k}] = {p} is within d_s of "
-                                     f"obstacle {i} at {c}: it could never be reached safely")
+                    raise ValueError(
+                        f"PatrolConfig.checkin_points[{k}] = {p} is within d_s of "
+                        f"obstacle {i} at {c}: it could never be reached safely"
+                    )

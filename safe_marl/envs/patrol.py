@@ -71,16 +71,20 @@ class PatrolEnv(EnvBase):
         # batch-innermost in memory (safe_marl.components): the compiled step and the shield
         # then read contiguous [d, n, envs] blocks; 2x faster observations at 4,096 envs
         self.obstacle_position = component_first(
-            torch.tensor(fixed, **f).reshape(m, d).expand(num_envs, m, d), 2)
+            torch.tensor(fixed, **f).reshape(m, d).expand(num_envs, m, d), 2
+        )
         self.obstacle_radius = component_first(
-            torch.full((num_envs, m), cfg.obstacle_radius, **f), 1)
+            torch.full((num_envs, m), cfg.obstacle_radius, **f), 1
+        )
         self.position, self.velocity, self.target = (
-            component_first(torch.zeros(num_envs, n, d, **f), 2) for _ in range(3))
+            component_first(torch.zeros(num_envs, n, d, **f), 2) for _ in range(3)
+        )
         self.checkin_index = torch.zeros(num_envs, n, dtype=torch.long, device=self.device)
         self.targets_reached = torch.zeros(num_envs, n, dtype=torch.long, device=self.device)
         self.step_count = torch.zeros(num_envs, dtype=torch.long, device=self.device)
-        self._transition, self._sense = ((compiled(transition), compiled(sense)) if cfg.compile
-                                         else (transition, sense))
+        self._transition, self._sense = (
+            (compiled(transition), compiled(sense)) if cfg.compile else (transition, sense)
+        )
         self._make_specs()
 
     # ------------------------------------------------------------------ specs
@@ -112,25 +116,30 @@ class PatrolEnv(EnvBase):
             position=Unbounded((*B, m, d), **f), radius=Unbounded((*B, m), **f), shape=(*B, m)
         )
         self.observation_spec = Composite(
-            {GROUP: agents, "obstacles": obstacles,
-             "collision": Binary(shape=(*B, 1), **flag),
-             "violating_pairs": Unbounded((*B, 1), device=self.device, dtype=torch.long)},
+            {
+                GROUP: agents,
+                "obstacles": obstacles,
+                "collision": Binary(shape=(*B, 1), **flag),
+                "violating_pairs": Unbounded((*B, 1), device=self.device, dtype=torch.long),
+            },
             shape=B,
         )
         self.action_spec = Composite(
-            {GROUP: Composite(action=Bounded(-cfg.a_max, cfg.a_max, (*B, n, d), **f),
-                              shape=(*B, n))},
+            {
+                GROUP: Composite(
+                    action=Bounded(-cfg.a_max, cfg.a_max, (*B, n, d), **f), shape=(*B, n)
+                )
+            },
             shape=B,
         )
         self.reward_spec = Composite(
             {GROUP: Composite(reward=Unbounded((*B, n, 1), **f), shape=(*B, n))}, shape=B
         )
         done = {k: Binary(shape=(*B, 1), **flag) for k in ("done", "terminated", "truncated")}
-        agent_done = {k: Binary(shape=(*B, n, 1), **flag)
-                      for k in ("done", "terminated", "truncated")}
-        self.done_spec = Composite(
-            {**done, GROUP: Composite(agent_done, shape=(*B, n))}, shape=B
-        )
+        agent_done = {
+            k: Binary(shape=(*B, n, 1), **flag) for k in ("done", "terminated", "truncated")
+        }
+        self.done_spec = Composite({**done, GROUP: Composite(agent_done, shape=(*B, n))}, shape=B)
 
     # ------------------------------------------------------------------ seeding
     def _set_seed(self, seed: int | None) -> None:
@@ -163,15 +172,25 @@ class PatrolEnv(EnvBase):
                 # check-in point clears every obstacle by > clearance. (+2r jammed 6 obstacles.)
                 checkin_blockers = self.checkin_points.expand(count, *self.checkin_points.shape)
                 self.obstacle_position[mask] = patrol_task.sample_clear_points(
-                    self.generator, count, cfg.n_obstacles, cfg.obstacle_radius,
-                    clearance + cfg.agent_radius, cfg.spawn,
+                    self.generator,
+                    count,
+                    cfg.n_obstacles,
+                    cfg.obstacle_radius,
+                    clearance + cfg.agent_radius,
+                    cfg.spawn,
                     checkin_blockers,
                     torch.full(checkin_blockers.shape[:-1], cfg.d_c, device=self.device),
                 )
             obstacles_p, obstacles_r = self.obstacle_position[mask], self.obstacle_radius[mask]
             self.position[mask] = patrol_task.sample_clear_points(
-                self.generator, count, cfg.n_agents, cfg.agent_radius, clearance,
-                cfg.spawn, obstacles_p, obstacles_r,
+                self.generator,
+                count,
+                cfg.n_agents,
+                cfg.agent_radius,
+                clearance,
+                cfg.spawn,
+                obstacles_p,
+                obstacles_r,
             )
             self.velocity[mask] = 0.0
             self.checkin_index[mask] = 0
@@ -187,16 +206,23 @@ class PatrolEnv(EnvBase):
             out.set((GROUP, k), agent_false.clone())
         return out
 
-    def _new_targets(self, mask: torch.Tensor, obstacles_p: torch.Tensor,
-                     obstacles_r: torch.Tensor) -> torch.Tensor:
+    def _new_targets(
+        self, mask: torch.Tensor, obstacles_p: torch.Tensor, obstacles_r: torch.Tensor
+    ) -> torch.Tensor:
         """Current check-in point for Patrolman II, a fresh random waypoint for Patrolman I."""
         cfg = self.config
         targets = self.checkin_points[self.checkin_index[mask] % len(self.checkin_points)]
         if self.waypoint_agents:  # only they are sampled: half the work with one of each
             targets[:, self.waypoint_agents] = patrol_task.sample_clear_points(
-                self.generator, len(targets), len(self.waypoint_agents), cfg.d_c,
-                cfg.agent_radius + cfg.d_s, cfg.spawn - cfg.agent_radius, obstacles_p,
-                obstacles_r)
+                self.generator,
+                len(targets),
+                len(self.waypoint_agents),
+                cfg.d_c,
+                cfg.agent_radius + cfg.d_s,
+                cfg.spawn - cfg.agent_radius,
+                obstacles_p,
+                obstacles_r,
+            )
         return targets
 
     # ------------------------------------------------------------------ step
@@ -218,11 +244,27 @@ class PatrolEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
         scripted = self._scripted_acceleration() if cfg.noncooperative_agents else None
-        (self.position, self.velocity, acceleration, gaps, distance, checked_in, task_reward,
-         reward) = self._transition(cfg, self.position, self.velocity, self.target,
-                                    self._validated_action(tensordict), scripted,
-                                    self.is_noncooperative, self.obstacle_position,
-                                    self.obstacle_radius, self.is_checkin_agent)
+        (
+            self.position,
+            self.velocity,
+            acceleration,
+            gaps,
+            distance,
+            checked_in,
+            task_reward,
+            reward,
+        ) = self._transition(
+            cfg,
+            self.position,
+            self.velocity,
+            self.target,
+            self._validated_action(tensordict),
+            scripted,
+            self.is_noncooperative,
+            self.obstacle_position,
+            self.obstacle_radius,
+            self.is_checkin_agent,
+        )
         self.step_count += 1
         self._advance_targets(distance, checked_in)
 
@@ -241,12 +283,16 @@ class PatrolEnv(EnvBase):
         """What the non-cooperative agents do instead of their actions."""
         cfg = self.config
         if cfg.noncooperative_policy == "pursuer":
-            return patrol_task.pursuit_acceleration(self.position, self.velocity,
-                                                    self.is_noncooperative,
-                                                    cfg.noncooperative_a_max)
-        return patrol_task.random_acceleration(self.generator, self.position.shape,
-                                               cfg.noncooperative_a_max, self.position.dtype,
-                                               self.device)
+            return patrol_task.pursuit_acceleration(
+                self.position, self.velocity, self.is_noncooperative, cfg.noncooperative_a_max
+            )
+        return patrol_task.random_acceleration(
+            self.generator,
+            self.position.shape,
+            cfg.noncooperative_a_max,
+            self.position.dtype,
+            self.device,
+        )
 
     def _advance_targets(self, distance: torch.Tensor, checked_in: torch.Tensor) -> None:
         waypoint_reached = ~self.is_checkin_agent & (distance <= self.config.d_c)
@@ -255,21 +301,32 @@ class PatrolEnv(EnvBase):
         self.checkin_index += checked_in
         envs = reached.any(-1)
         if envs.any():
-            fresh = self._new_targets(envs, self.obstacle_position[envs],
-                                      self.obstacle_radius[envs])
+            fresh = self._new_targets(
+                envs, self.obstacle_position[envs], self.obstacle_radius[envs]
+            )
             keep = ~reached[envs].unsqueeze(-1)
             self.target[envs] = torch.where(keep, self.target[envs], fresh)
 
     # ------------------------------------------------------------------ observation
-    def _observe(self, acceleration: torch.Tensor,
-                 gaps: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
-                 task_reward: torch.Tensor | None = None) -> TensorDictBase:
+    def _observe(
+        self,
+        acceleration: torch.Tensor,
+        gaps: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+        task_reward: torch.Tensor | None = None,
+    ) -> TensorDictBase:
         cfg = self.config
         if gaps is None:
             gaps = arena_gaps(cfg, self.position, self.obstacle_position, self.obstacle_radius)
         observation, min_gap, hit_agent, hit_obstacle, hit_wall, pairs = self._sense(
-            cfg, self.position, self.velocity, self.target, self.is_checkin_agent,
-            self.obstacle_position, self.obstacle_radius, gaps)
+            cfg,
+            self.position,
+            self.velocity,
+            self.target,
+            self.is_checkin_agent,
+            self.obstacle_position,
+            self.obstacle_radius,
+            gaps,
+        )
         B, n, m = self.batch_size, cfg.n_agents, cfg.n_obstacles
         agents = TensorDict(
             observation=observation,
@@ -282,40 +339,63 @@ class PatrolEnv(EnvBase):
             violation_obstacle=hit_obstacle.unsqueeze(-1),
             violation_wall=hit_wall.unsqueeze(-1),
             targets_reached=self.targets_reached.unsqueeze(-1).clone(),
-            task_reward=(task_reward.unsqueeze(-1) if task_reward is not None
-                         else self.position.new_zeros(*B, n, 1)),
+            task_reward=(
+                task_reward.unsqueeze(-1)
+                if task_reward is not None
+                else self.position.new_zeros(*B, n, 1)
+            ),
             noncooperative=self.is_noncooperative.view(1, n, 1).expand(*B, n, 1).clone(),
-            batch_size=(*B, n), device=self.device,
+            batch_size=(*B, n),
+            device=self.device,
         )
-        obstacles = TensorDict(position=self.obstacle_position.clone(),
-                               radius=self.obstacle_radius.clone(), batch_size=(*B, m),
-                               device=self.device)
+        obstacles = TensorDict(
+            position=self.obstacle_position.clone(),
+            radius=self.obstacle_radius.clone(),
+            batch_size=(*B, m),
+            device=self.device,
+        )
         return TensorDict(
-            {GROUP: agents, "obstacles": obstacles,
-             "collision": (hit_agent | hit_obstacle | hit_wall).any(-1, keepdim=True),
-             "violating_pairs": pairs.unsqueeze(-1)},
-            batch_size=B, device=self.device,
+            {
+                GROUP: agents,
+                "obstacles": obstacles,
+                "collision": (hit_agent | hit_obstacle | hit_wall).any(-1, keepdim=True),
+                "violating_pairs": pairs.unsqueeze(-1),
+            },
+            batch_size=B,
+            device=self.device,
         )
 
 
 # The step's arithmetic as pure functions (``PatrolConfig.compile`` runs them through
 # ``torch.compile``); the env above keeps the state, the sampling and the TensorDicts.
 
-def arena_gaps(cfg: PatrolConfig, position: torch.Tensor, obstacle_position: torch.Tensor,
-               obstacle_radius: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+
+def arena_gaps(
+    cfg: PatrolConfig,
+    position: torch.Tensor,
+    obstacle_position: torch.Tensor,
+    obstacle_radius: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Surface gaps of every agent to the other agents, the obstacles and the walls."""
     return (
         physics.agent_agent_gaps(position, cfg.agent_radius),
-        physics.agent_obstacle_gaps(position, cfg.agent_radius, obstacle_position,
-                                    obstacle_radius),
+        physics.agent_obstacle_gaps(position, cfg.agent_radius, obstacle_position, obstacle_radius),
         physics.wall_gaps(position, cfg.agent_radius, cfg.arena_half_size),
     )
 
 
-def transition(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor,
-               target: torch.Tensor, action: torch.Tensor, scripted: torch.Tensor | None,
-               is_noncooperative: torch.Tensor, obstacle_position: torch.Tensor,
-               obstacle_radius: torch.Tensor, is_checkin_agent: torch.Tensor) -> tuple:
+def transition(
+    cfg: PatrolConfig,
+    position: torch.Tensor,
+    velocity: torch.Tensor,
+    target: torch.Tensor,
+    action: torch.Tensor,
+    scripted: torch.Tensor | None,
+    is_noncooperative: torch.Tensor,
+    obstacle_position: torch.Tensor,
+    obstacle_radius: torch.Tensor,
+    is_checkin_agent: torch.Tensor,
+) -> tuple:
     """One step of the arena (eqs. 12-13) and its reward (eqs. 19-20, plus the progress
     shaping). The actions are scaled onto the ball, the non-cooperative agents' replaced by their
     ``scripted`` accelerations. Returns the new position and velocity, the applied acceleration,
@@ -336,11 +416,17 @@ def transition(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor
     checked_in = is_checkin_agent & (distance <= cfg.d_c)
     entity_gaps = from_components(torch.cat([to_components(g, 2) for g in gaps[:2]]), 2)
     task_reward = patrol_task.patrol_reward(
-        entity_gaps, entity_gaps <= cfg.sensing_radius, checked_in, cfg.d_s,
-        cfg.reward_collision, cfg.reward_safe, cfg.reward_checkin,
+        entity_gaps,
+        entity_gaps <= cfg.sensing_radius,
+        checked_in,
+        cfg.d_s,
+        cfg.reward_collision,
+        cfg.reward_safe,
+        cfg.reward_checkin,
     )
-    reward = task_reward + patrol_task.progress_reward(distance_before, distance,
-                                                       cfg.reward_progress)
+    reward = task_reward + patrol_task.progress_reward(
+        distance_before, distance, cfg.reward_progress
+    )
     return p, v, acceleration, gaps, distance, checked_in, task_reward, reward
 
 
@@ -349,10 +435,16 @@ def _distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return from_components(norm(to_components(x - y, 2)), 1)
 
 
-def sense(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor,
-          target: torch.Tensor, is_checkin_agent: torch.Tensor, obstacle_position: torch.Tensor,
-          obstacle_radius: torch.Tensor,
-          gaps: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> tuple:
+def sense(
+    cfg: PatrolConfig,
+    position: torch.Tensor,
+    velocity: torch.Tensor,
+    target: torch.Tensor,
+    is_checkin_agent: torch.Tensor,
+    obstacle_position: torch.Tensor,
+    obstacle_radius: torch.Tensor,
+    gaps: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+) -> tuple:
     """Each agent's local observation, its minimal gap, its violation flags by kind and the
     number of violating pairs per env."""
     gap_agents, gap_obstacles, gap_walls = gaps
@@ -360,9 +452,22 @@ def sense(cfg: PatrolConfig, position: torch.Tensor, velocity: torch.Tensor,
         gap_agents, gap_obstacles, gap_walls, cfg.d_s
     )
     observation = patrol_task.local_observation(
-        position, velocity, target, is_checkin_agent, obstacle_position, obstacle_radius,
-        gap_agents, gap_obstacles, cfg.sensing_radius,
+        position,
+        velocity,
+        target,
+        is_checkin_agent,
+        obstacle_position,
+        obstacle_radius,
+        gap_agents,
+        gap_obstacles,
+        cfg.sensing_radius,
     )
     min_gap = torch.cat([pairs_first(g) for g in gaps], 1).amin(1)  # [n, *B]
-    return (observation, from_components(min_gap, 1).unsqueeze(-1), hit_agent, hit_obstacle,
-            hit_wall, pairs)
+    return (
+        observation,
+        from_components(min_gap, 1).unsqueeze(-1),
+        hit_agent,
+        hit_obstacle,
+        hit_wall,
+        pairs,
+    )

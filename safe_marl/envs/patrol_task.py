@@ -76,19 +76,26 @@ def pursuit_acceleration(
     rel_p = position.unsqueeze(-3) - position.unsqueeze(-2)  # [*B, i, j, d]: p_j - p_i
     rel_v = velocity.unsqueeze(-3) - velocity.unsqueeze(-2)
     distance = rel_p.norm(dim=-1).masked_fill(pursuer, float("inf"))  # only non-pursuers
-    nearest = distance.argmin(-1)[..., None, None].expand(*position.shape[:-1], 1,
-                                                          position.shape[-1])
+    nearest = distance.argmin(-1)[..., None, None].expand(
+        *position.shape[:-1], 1, position.shape[-1]
+    )
     aim = (rel_p.gather(-2, nearest) + lead * rel_v.gather(-2, nearest)).squeeze(-2)
     accel = a_max * aim / aim.norm(dim=-1, keepdim=True).clamp_min(1e-9)
     return accel * pursuer.unsqueeze(-1)
 
 
-def random_acceleration(generator: torch.Generator, shape: torch.Size, a_max: float,
-                        dtype: torch.dtype, device: torch.device) -> Tensor:
+def random_acceleration(
+    generator: torch.Generator,
+    shape: torch.Size,
+    a_max: float,
+    dtype: torch.dtype,
+    device: torch.device,
+) -> Tensor:
     """Accelerations uniform in the ball ``||a|| <= a_max``, ``shape = [*B, n, d]``."""
     direction = torch.randn(shape, generator=generator, dtype=dtype, device=device)
-    radius = torch.rand(*shape[:-1], 1, generator=generator, dtype=dtype,
-                        device=device) ** (1 / shape[-1])
+    radius = torch.rand(*shape[:-1], 1, generator=generator, dtype=dtype, device=device) ** (
+        1 / shape[-1]
+    )
     return a_max * radius * direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
@@ -121,8 +128,11 @@ def local_observation(
     # [2d, n, n - 1, *B]: relative position and velocity of every other agent
     state = torch.cat([p, v])
     rel = off_diagonal(state.unsqueeze(1) - state.unsqueeze(2), features=trailing)
-    seen_agents = off_diagonal(pairs_first(gap_agents) <= sensing_radius,
-                               features=trailing).to(p.dtype).unsqueeze(0)  # [1, n, n - 1, *B]
+    seen_agents = (
+        off_diagonal(pairs_first(gap_agents) <= sensing_radius, features=trailing)
+        .to(p.dtype)
+        .unsqueeze(0)
+    )  # [1, n, n - 1, *B]
     agent_part = torch.cat([rel * seen_agents, seen_agents])
     obstacle_rel = obstacles.unsqueeze(1) - p.unsqueeze(2)  # [d, n, m, *B]
     seen_obstacles = (pairs_first(gap_obstacles) <= sensing_radius).to(p.dtype)
@@ -169,8 +179,16 @@ def sample_clear_points(
     todo = torch.ones(batch, dtype=torch.bool, device=out.device)
     for _ in range(restarts):
         idx = todo.nonzero().squeeze(-1)
-        points, ok = _place_discs(generator, count, radius, clearance, limit,
-                                  blocker_position[idx], blocker_radius[idx], tries)
+        points, ok = _place_discs(
+            generator,
+            count,
+            radius,
+            clearance,
+            limit,
+            blocker_position[idx],
+            blocker_radius[idx],
+            tries,
+        )
         out[idx[ok]] = points[ok]
         todo[idx[ok]] = False
         if not todo.any():
@@ -183,8 +201,14 @@ def sample_clear_points(
 
 
 def _place_discs(
-    generator: torch.Generator, count: int, radius: float, clearance: float, limit: float,
-    placed_p: Tensor, placed_r: Tensor, tries: int,
+    generator: torch.Generator,
+    count: int,
+    radius: float,
+    clearance: float,
+    limit: float,
+    placed_p: Tensor,
+    placed_r: Tensor,
+    tries: int,
 ) -> tuple[Tensor, Tensor]:
     """One sequential placement attempt; returns the discs and which batch elements succeeded.
 
@@ -200,16 +224,25 @@ def _place_discs(
         point = [placed_p.new_zeros(batch) for _ in range(d)]
         todo = torch.ones_like(ok)
         for _ in range(math.ceil(tries / _DRAWS_AT_ONCE)):
-            draw = torch.rand(d, batch, _DRAWS_AT_ONCE, generator=generator,
-                              device=placed_p.device, dtype=placed_p.dtype)
+            draw = torch.rand(
+                d,
+                batch,
+                _DRAWS_AT_ONCE,
+                generator=generator,
+                device=placed_p.device,
+                dtype=placed_p.dtype,
+            )
             candidates = (draw * 2 - 1) * limit
-            centre = norm([c.unsqueeze(-1) - p.unsqueeze(-2)
-                           for c, p in zip(candidates, placed, strict=True)])
+            centre = norm(
+                [c.unsqueeze(-1) - p.unsqueeze(-2) for c, p in zip(candidates, placed, strict=True)]
+            )
             clear = (centre - placed_r.unsqueeze(-2) - radius > clearance).all(-1)
             first_clear = clear.int().argmax(-1, keepdim=True)  # the first clear draw
             found = todo & clear.any(-1)
-            point = [torch.where(found, c.gather(1, first_clear).squeeze(1), x)
-                     for c, x in zip(candidates, point, strict=True)]
+            point = [
+                torch.where(found, c.gather(1, first_clear).squeeze(1), x)
+                for c, x in zip(candidates, point, strict=True)
+            ]
             todo = todo & ~found
             if not todo.any():
                 break

@@ -23,10 +23,25 @@ from safe_marl.envs.patrol import GROUP, PatrolEnv
 
 AGENT_PREFIX = "patrolman"
 #: per-agent entries of the env's tensordict copied into every agent's info dict
-INFO_KEYS = ("min_gap", "violation_agent", "violation_obstacle", "violation_wall",
-             "targets_reached")
-_AGENT_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
-                  "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
+INFO_KEYS = (
+    "min_gap",
+    "violation_agent",
+    "violation_obstacle",
+    "violation_wall",
+    "targets_reached",
+)
+_AGENT_COLOURS = (
+    "tab:blue",
+    "tab:orange",
+    "tab:green",
+    "tab:red",
+    "tab:purple",
+    "tab:brown",
+    "tab:pink",
+    "tab:olive",
+    "tab:cyan",
+    "tab:gray",
+)
 
 
 class PatrolParallelEnv(ParallelEnv):
@@ -55,8 +70,10 @@ class PatrolParallelEnv(ParallelEnv):
         **overrides: Any,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"unknown render_mode {render_mode!r}; expected None or one of "
-                             f"{self.metadata['render_modes']}")
+            raise ValueError(
+                f"unknown render_mode {render_mode!r}; expected None or one of "
+                f"{self.metadata['render_modes']}"
+            )
         self.render_mode = render_mode
         self._env = PatrolEnv(num_envs=1, config=config, **overrides)
         self.config = cfg = self._env.config
@@ -111,11 +128,14 @@ class PatrolParallelEnv(ParallelEnv):
         missing = [a for a in self.agents if a not in actions]
         extra = [a for a in actions if a not in self.agents]
         if missing or extra:
-            raise ValueError(f"actions must have exactly one entry per live agent; missing "
-                             f"{missing}, unexpected {extra}")
+            raise ValueError(
+                f"actions must have exactly one entry per live agent; missing "
+                f"{missing}, unexpected {extra}"
+            )
         action = torch.stack([self._to_tensor(agent, actions[agent]) for agent in self.agents])
-        td = TensorDict({GROUP: {"action": action.unsqueeze(0)}}, batch_size=[1],
-                        device=self._env.device)
+        td = TensorDict(
+            {GROUP: {"action": action.unsqueeze(0)}}, batch_size=[1], device=self._env.device
+        )
         out = self._env.step(td)["next"]
         rewards = out[GROUP, "reward"][0, :, 0].tolist()
         terminated = out[GROUP, "terminated"][0, :, 0].tolist()
@@ -140,8 +160,10 @@ class PatrolParallelEnv(ParallelEnv):
         (a cross of the agent's colour, joined to it by a dotted line).
         """
         if self.render_mode is None:
-            gymnasium.logger.warn("render() called without a render_mode; pass "
-                                  "render_mode='rgb_array' to the constructor")
+            gymnasium.logger.warn(
+                "render() called without a render_mode; pass "
+                "render_mode='rgb_array' to the constructor"
+            )
             return None
         if not self._was_reset:
             raise RuntimeError("call reset() before render()")
@@ -189,16 +211,26 @@ class PatrolParallelEnv(ParallelEnv):
         ax.set_axis_off()
         ax.add_patch(Rectangle((-h, -h), 2 * h, 2 * h, fill=False, edgecolor="black", lw=2))
 
-        for (x, y), r in zip(env.obstacle_position[0, :, :2].tolist(),
-                             env.obstacle_radius[0].tolist(), strict=True):
+        for (x, y), r in zip(
+            env.obstacle_position[0, :, :2].tolist(), env.obstacle_radius[0].tolist(), strict=True
+        ):
             ax.add_patch(Circle((x, y), r, facecolor="dimgray", edgecolor="black"))
-            ax.add_patch(Circle((x, y), r + cfg.d_s, fill=False, edgecolor="dimgray",
-                                linestyle="--", lw=1))
+            ax.add_patch(
+                Circle((x, y), r + cfg.d_s, fill=False, edgecolor="dimgray", linestyle="--", lw=1)
+            )
 
         side = 0.06 * h
         for k, (x, y) in enumerate(p[:2] for p in cfg.checkin_points):
-            ax.add_patch(Rectangle((x - side / 2, y - side / 2), side, side,
-                                   facecolor="gold", edgecolor="black", lw=0.8))
+            ax.add_patch(
+                Rectangle(
+                    (x - side / 2, y - side / 2),
+                    side,
+                    side,
+                    facecolor="gold",
+                    edgecolor="black",
+                    lw=0.8,
+                )
+            )
             ax.text(x, y + 0.8 * side, str(k + 1), ha="center", va="bottom", fontsize=8)
 
         positions = env.position[0, :, :2].tolist()

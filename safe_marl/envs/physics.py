@@ -78,8 +78,7 @@ def violations(
     batch-innermost, see :mod:`safe_marl.components`).
     """
     # pairs-first 0/1 integers [n, k, *B]: inductor reduces bool tensors element by element
-    close = [pairs_first((g <= d_s).int())
-             for g in (gap_agents, gap_obstacles, gap_walls)]
+    close = [pairs_first((g <= d_s).int()) for g in (gap_agents, gap_obstacles, gap_walls)]
     n = gap_agents.shape[-1]
     above_diagonal = torch.ones(n, n, dtype=torch.int, device=gap_agents.device).triu(1)
     unordered = close[0] * above_diagonal.view(n, n, *[1] * (gap_agents.dim() - 2))

@@ -48,8 +48,14 @@ def class_k(h: Tensor, gamma: float, barrier: str) -> Tensor:
     raise ValueError(f"barrier must be 'inverse' or 'linear', got {barrier!r}")
 
 
-def braking_bound(gap: Tensor, rate: Tensor, braking: Tensor | float, dt: float,
-                  decay: float = 1.0, decay_distance: float = math.inf) -> Tensor:
+def braking_bound(
+    gap: Tensor,
+    rate: Tensor,
+    braking: Tensor | float,
+    dt: float,
+    decay: float = 1.0,
+    decay_distance: float = math.inf,
+) -> Tensor:
     """Least acceleration ``alpha*`` away from a plane that keeps the braking invariant (exact).
 
     A point at distance ``gap`` from a plane, moving away at ``rate``, holds an acceleration
@@ -81,7 +87,12 @@ def braking_bound(gap: Tensor, rate: Tensor, braking: Tensor | float, dt: float,
 
 
 def discrete_pair_barrier(
-    dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, dt: float, decay: float = 1.0,
+    dp: Tensor,
+    dv: Tensor,
+    distance: Tensor,
+    braking: Tensor,
+    dt: float,
+    decay: float = 1.0,
     decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The exact discrete-time row of a pair (ours): :func:`braking_bound` along ``w = dp / n``.
@@ -99,8 +110,14 @@ def discrete_pair_barrier(
 
 
 def discrete_shared_barrier(
-    dp: Tensor, velocity: Tensor, other_velocity: Tensor, distance: Tensor, braking: Tensor,
-    dt: float, decay: float = 1.0, decay_distance: float = math.inf,
+    dp: Tensor,
+    velocity: Tensor,
+    other_velocity: Tensor,
+    distance: Tensor,
+    braking: Tensor,
+    dt: float,
+    decay: float = 1.0,
+    decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The exact discrete-time row of agent ``a`` against a cooperative neighbour ``b`` (ours).
 
@@ -123,8 +140,14 @@ def discrete_shared_barrier(
 
 
 def discrete_wall_barrier(
-    normal: Tensor, gap: Tensor, velocity: Tensor, braking: Tensor, d_s: float, dt: float,
-    decay: float = 1.0, decay_distance: float = math.inf,
+    normal: Tensor,
+    gap: Tensor,
+    velocity: Tensor,
+    braking: Tensor,
+    d_s: float,
+    dt: float,
+    decay: float = 1.0,
+    decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The exact discrete-time row of a flat wall with outward unit ``normal`` (ours):
     ``normal . a <= -alpha*`` with :func:`braking_bound` of the gap beyond ``d_s``.
@@ -133,13 +156,23 @@ def discrete_wall_barrier(
     """
     slack = gap - d_s
     bound = braking_bound(slack, -dot(normal, velocity), braking, dt, decay, decay_distance)
-    return (torch.broadcast_to(normal, (len(normal), *bound.shape)), -bound, slack,
-            slack > DOMAIN_EPS)
+    return (
+        torch.broadcast_to(normal, (len(normal), *bound.shape)),
+        -bound,
+        slack,
+        slack > DOMAIN_EPS,
+    )
 
 
 def pair_barrier(
-    dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, gamma: float, barrier: str,
-    dt: float | None = None, decay_distance: float = math.inf,
+    dp: Tensor,
+    dv: Tensor,
+    distance: Tensor,
+    braking: Tensor,
+    gamma: float,
+    barrier: str,
+    dt: float | None = None,
+    decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Pairwise barrier (eqs. 15-21) for relative state ``dp, dv`` ``[d, ...]``.
 
@@ -166,14 +199,22 @@ def pair_barrier(
     root = (2 * braking * safe_slack).sqrt()
     pv = dot(dp, dv)
     h = pv / safe_n + root
-    rhs = (class_k(h, gamma, barrier) * safe_n + dot(dv, dv) - (pv / safe_n) ** 2
-           + braking * pv / root)
+    rhs = (
+        class_k(h, gamma, barrier) * safe_n + dot(dv, dv) - (pv / safe_n) ** 2 + braking * pv / root
+    )
     return -dp, rhs, h, in_domain
 
 
 def noncooperative_barrier(
-    dp: Tensor, dv: Tensor, distance: Tensor, braking: Tensor, other_a_max: float, gamma: float,
-    barrier: str, dt: float | None = None, decay_distance: float = math.inf,
+    dp: Tensor,
+    dv: Tensor,
+    distance: Tensor,
+    braking: Tensor,
+    other_a_max: float,
+    gamma: float,
+    barrier: str,
+    dt: float | None = None,
+    decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Barrier against a moving entity that does not cooperate (ours, beyond the paper).
 
@@ -202,16 +243,26 @@ def noncooperative_barrier(
     """
     capacity = braking - other_a_max
     if not bool((capacity > 0).all()):
-        raise ValueError(f"noncooperative barrier needs braking capacity > the other's "
-                         f"acceleration bound {other_a_max}; got braking {braking}")
-    row, rhs, h, in_domain = pair_barrier(dp, dv, distance, capacity, gamma, barrier, dt,
-                                          decay_distance)
+        raise ValueError(
+            f"noncooperative barrier needs braking capacity > the other's "
+            f"acceleration bound {other_a_max}; got braking {braking}"
+        )
+    row, rhs, h, in_domain = pair_barrier(
+        dp, dv, distance, capacity, gamma, barrier, dt, decay_distance
+    )
     return row, rhs - other_a_max * norm(row), h, in_domain
 
 
 def wall_barrier(
-    normal: Tensor, gap: Tensor, velocity: Tensor, a_max: Tensor, d_s: float, gamma: float,
-    barrier: str, dt: float | None = None, decay_distance: float = math.inf,
+    normal: Tensor,
+    gap: Tensor,
+    velocity: Tensor,
+    a_max: Tensor,
+    d_s: float,
+    gamma: float,
+    barrier: str,
+    dt: float | None = None,
+    decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Barrier of a flat wall with outward unit ``normal`` ``[d, ...]`` and surface ``gap``.
 
@@ -223,8 +274,9 @@ def wall_barrier(
     Returns ``(row, rhs, h, in_domain)`` like :func:`pair_barrier`, with ``row = normal``.
     """
     if barrier == "discrete":
-        return discrete_wall_barrier(normal, gap, velocity, a_max, d_s, _step(dt), gamma,
-                                     decay_distance)
+        return discrete_wall_barrier(
+            normal, gap, velocity, a_max, d_s, _step(dt), gamma, decay_distance
+        )
     slack = gap - d_s
     in_domain = slack > DOMAIN_EPS
     root = (2 * a_max * torch.where(in_domain, slack, torch.ones_like(slack))).sqrt()

@@ -100,8 +100,9 @@ class BarrierConfig:
         if self.barrier not in BARRIERS:
             raise ValueError(f"barrier must be one of {BARRIERS}, got {self.barrier!r}")
         if self.barrier == "discrete" and self.gamma > 1:
-            raise ValueError(f"gamma is the decay in (0, 1] for barrier='discrete', got "
-                             f"{self.gamma}")
+            raise ValueError(
+                f"gamma is the decay in (0, 1] for barrier='discrete', got {self.gamma}"
+            )
         if not self.decay_distance > 0:
             raise ValueError(f"decay_distance must be > 0, got {self.decay_distance}")
         if not 0 < self.dt < float("inf"):
@@ -171,18 +172,30 @@ def collision_rows(
         closer than the barrier's domain allows; its row then demands full acceleration away
         from it (``row . a <= -a_max`` along the separating direction).
     """
+
     def vectors(x: Tensor | None) -> Tensor | None:
         return None if x is None else to_components(x, 2)
 
     A, b, weight, out_of_domain = component_rows(
-        vectors(position), vectors(velocity), agent_radius, a_max, config,
+        vectors(position),
+        vectors(velocity),
+        agent_radius,
+        a_max,
+        config,
         vectors(obstacle_position),
         None if obstacle_radius is None else to_components(obstacle_radius, 1),
-        arena_half_size, vectors(neighbour_acceleration),
+        arena_half_size,
+        vectors(neighbour_acceleration),
         None if noncooperative is None else to_components(noncooperative, 1),
-        vectors(neighbour_position), vectors(neighbour_velocity))
-    return (from_components(A, 3), from_components(b, 2), from_components(weight, 2),
-            from_components(out_of_domain, 1))
+        vectors(neighbour_position),
+        vectors(neighbour_velocity),
+    )
+    return (
+        from_components(A, 3),
+        from_components(b, 2),
+        from_components(weight, 2),
+        from_components(out_of_domain, 1),
+    )
 
 
 def _neighbour_slots(x: Tensor) -> Tensor:
@@ -205,12 +218,14 @@ def _separated(dp: Tensor) -> Tensor:
     return torch.where(dot(dp, dp) > 0, dp, tie)
 
 
-def _as_qp_rows(row: Tensor, b: Tensor, in_domain: Tensor, seen: Tensor | None, a_max: Tensor
-                ) -> tuple[Tensor, Tensor, Tensor]:
+def _as_qp_rows(
+    row: Tensor, b: Tensor, in_domain: Tensor, seen: Tensor | None, a_max: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
     """A group's rows ``[d, k, ...]``, ``[k, ...]`` as the QP reads them: outside the barrier's
     domain the row demands full acceleration away from the entity; an unseen row is ``0 a <= 1``
     (``seen`` ``None``: every row is seen). Also whether a seen row is out of its domain, as a
     float ``[...]`` (a max over the group)."""
+
     def shown(x: Tensor, unseen: float) -> Tensor:
         return x if seen is None else torch.where(seen, x, unseen)
 
@@ -243,6 +258,7 @@ def component_rows(
     cfg = config
     full = torch.tensor(a_max, dtype=position.dtype, device=position.device)
     braking = cfg.braking_fraction * full
+
     def seen(gap: Tensor) -> Tensor | None:
         """Rows within the sensing radius, of agents that run the shield (``None``: all; a
         flag that is always true would still be computed and stored when compiled)."""
@@ -261,12 +277,20 @@ def component_rows(
         dv = velocity.unsqueeze(1) - _neighbour_slots(v_nb)
         distance = full.new_tensor(2 * agent_radius + cfg.d_s + cfg.margin + cfg.neighbour_margin)
         if cfg.cooperation == "split" and cfg.barrier == "discrete":
-            row, b, _, ok = discrete_shared_barrier(dp, velocity.unsqueeze(1),
-                                                    _neighbour_slots(v_nb), distance, braking,
-                                                    cfg.dt, cfg.gamma, cfg.decay_distance)
+            row, b, _, ok = discrete_shared_barrier(
+                dp,
+                velocity.unsqueeze(1),
+                _neighbour_slots(v_nb),
+                distance,
+                braking,
+                cfg.dt,
+                cfg.gamma,
+                cfg.decay_distance,
+            )
         else:
-            row, b, _, ok = pair_barrier(dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier,
-                                         cfg.dt, cfg.decay_distance)
+            row, b, _, ok = pair_barrier(
+                dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier, cfg.dt, cfg.decay_distance
+            )
         if cfg.cooperation == "split" and cfg.barrier != "discrete":
             b = b * 0.5  # equal a_max: each agent enforces half (Wang, Ames, Egerstedt 2017)
         elif cfg.cooperation == "observed":
@@ -275,9 +299,17 @@ def component_rows(
             b = b + (row * _neighbour_slots(neighbour_acceleration)).sum(0)
         weight = torch.ones_like(b)
         if noncooperative is not None and bool(noncooperative.any()):
-            _, b_nc, _, ok_nc = noncooperative_barrier(dp, dv, distance, braking,
-                                                       cfg.noncooperative_a_max, cfg.gamma,
-                                                       cfg.barrier, cfg.dt, cfg.decay_distance)
+            _, b_nc, _, ok_nc = noncooperative_barrier(
+                dp,
+                dv,
+                distance,
+                braking,
+                cfg.noncooperative_a_max,
+                cfg.gamma,
+                cfg.barrier,
+                cfg.dt,
+                cfg.decay_distance,
+            )
             other_nc = _neighbour_slots(noncooperative.unsqueeze(0))[0]
             b, ok = torch.where(other_nc, b_nc, b), torch.where(other_nc, ok_nc, ok)
             weight = torch.where(other_nc, cfg.fallback_weight, weight)
@@ -290,9 +322,16 @@ def component_rows(
         dp = position.unsqueeze(1) - obstacle_position.unsqueeze(2)  # [d, m, n, *B]
         radius = obstacle_radius.unsqueeze(1)
         dv = velocity.unsqueeze(1).expand_as(dp)
-        row, b, _, ok = pair_barrier(dp, dv, agent_radius + radius + cfg.d_s + cfg.margin,
-                                     braking, cfg.gamma, cfg.barrier, cfg.dt,
-                                     cfg.decay_distance)
+        row, b, _, ok = pair_barrier(
+            dp,
+            dv,
+            agent_radius + radius + cfg.d_s + cfg.margin,
+            braking,
+            cfg.gamma,
+            cfg.barrier,
+            cfg.dt,
+            cfg.decay_distance,
+        )
         gap = norm(dp) - agent_radius - radius
         row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), gaps.append(gap)
@@ -303,8 +342,11 @@ def component_rows(
         # keep only the k nearest entities' rows (gathered, not masked: the QP's cost grows
         # with its row count, so the per-agent cost stays flat however many agents there are)
         gap = torch.cat(gaps)
-        nearest = gap.masked_fill(gap > cfg.sensing_radius, float("inf")).topk(
-            cfg.k_nearest, dim=0, largest=False).indices
+        nearest = (
+            gap.masked_fill(gap > cfg.sensing_radius, float("inf"))
+            .topk(cfg.k_nearest, dim=0, largest=False)
+            .indices
+        )
         rows = [torch.cat(rows, 1).gather(1, nearest.unsqueeze(0).expand(d, *nearest.shape))]
         rhs, weights = ([torch.cat(x).gather(0, nearest)] for x in (rhs, weights))
 
@@ -312,14 +354,25 @@ def component_rows(
         eye = torch.eye(d, dtype=position.dtype, device=position.device)
         normal = torch.cat([eye, -eye], 1).view(d, 2 * d, *[1] * (1 + len(batch)))
         gap = torch.cat([arena_half_size - position, arena_half_size + position]) - agent_radius
-        row, b, _, ok = wall_barrier(normal, gap, velocity.unsqueeze(1), braking,
-                                     cfg.d_s + cfg.margin, cfg.gamma, cfg.barrier, cfg.dt,
-                                     cfg.decay_distance)
+        row, b, _, ok = wall_barrier(
+            normal,
+            gap,
+            velocity.unsqueeze(1),
+            braking,
+            cfg.d_s + cfg.margin,
+            cfg.gamma,
+            cfg.barrier,
+            cfg.dt,
+            cfg.decay_distance,
+        )
         row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), weights.append(torch.full_like(b, cfg.fallback_weight))
         out = torch.maximum(out, group_out)
 
     if not rows:
-        return (position.new_zeros(d, 0, n, *batch), *[position.new_zeros(0, n, *batch)] * 2,
-                out > 0)
+        return (
+            position.new_zeros(d, 0, n, *batch),
+            *[position.new_zeros(0, n, *batch)] * 2,
+            out > 0,
+        )
     return torch.cat(rows, 1), torch.cat(rhs), torch.cat(weights), out > 0

@@ -117,8 +117,13 @@ def _combine(A_S: Sequence[Sequence[Tensor]], weights: Sequence[Tensor]) -> list
 
 
 def _active_set_solution(
-    u_hat: Tensor, A_S: Sequence[Sequence[Tensor]], b_S: Sequence[Tensor], pad: Sequence[Tensor],
-    on_sphere: Tensor, radius: Tensor, certify: bool = False
+    u_hat: Tensor,
+    A_S: Sequence[Sequence[Tensor]],
+    b_S: Sequence[Tensor],
+    pad: Sequence[Tensor],
+    on_sphere: Tensor,
+    radius: Tensor,
+    certify: bool = False,
 ) -> Tensor | tuple[Tensor, Tensor]:
     """Closed-form solution of each active set (module docstring).
 
@@ -144,10 +149,13 @@ def _active_set_solution(
     w2 = dot(w, w)
     # double-where: square roots only see safe inputs, so no NaN/inf leaks into gradients
     use = on_sphere & (rho2 > 0) & (w2 > eps**2)
-    scale = (torch.where(use, rho2, torch.ones_like(rho2)).sqrt()
-             / torch.where(use, w2, torch.ones_like(w2)).sqrt())
-    u = torch.stack([torch.where(use, c_i + scale * w_i, q_i)
-                     for c_i, w_i, q_i in zip(c, w, q, strict=True)])
+    scale = (
+        torch.where(use, rho2, torch.ones_like(rho2)).sqrt()
+        / torch.where(use, w2, torch.ones_like(w2)).sqrt()
+    )
+    u = torch.stack(
+        [torch.where(use, c_i + scale * w_i, q_i) for c_i, w_i, q_i in zip(c, w, q, strict=True)]
+    )
     if not certify:
         return u
     tol = _tolerance(u_hat, radius, _TOL[u_hat.dtype])
@@ -166,8 +174,9 @@ def _tolerance(u_hat: Tensor, radius: Tensor, unit: float) -> Tensor:
     return unit * (1 + dot(u_hat, u_hat).sqrt() + finite_r)
 
 
-def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
-                 unroll: bool = False) -> Tensor:
+def _is_feasible(
+    u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor, unroll: bool = False
+) -> Tensor:
     """``u`` ``[d, N]`` satisfies every row of ``A`` ``[d, k, N]``, ``b`` ``[k, N]`` and the
     norm bound, within ``tol``. ``unroll``: the rows' maximum as ``k`` elementwise maxima, which
     ``torch.compile`` fuses into the loop around it (a reduction is a loop of its own, which
@@ -177,8 +186,10 @@ def _is_feasible(u: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
     if not A.shape[1]:
         rows_ok = torch.ones_like(tol, dtype=torch.bool)
     elif unroll:
-        rows_ok = functools.reduce(torch.maximum, (dot(A[:, i], u) - b[i]
-                                                   for i in range(A.shape[1]))) <= tol
+        rows_ok = (
+            functools.reduce(torch.maximum, (dot(A[:, i], u) - b[i] for i in range(A.shape[1])))
+            <= tol
+        )
     else:
         rows_ok = (dot(A, u.unsqueeze(1)) - b).amax(0) <= tol
     return rows_ok & (dot(u, u).sqrt() <= radius + tol)
@@ -206,8 +217,7 @@ def _unit_rows(A: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
     return torch.where(live, A / norm, 0), torch.where(live, b / norm, b)
 
 
-def _live_rows(A: Tensor, b: Tensor, tol: Tensor, rows_in: Tensor | None
-               ) -> tuple[Tensor, Tensor]:
+def _live_rows(A: Tensor, b: Tensor, tol: Tensor, rows_in: Tensor | None) -> tuple[Tensor, Tensor]:
     """Which of the unit or zero rows ``A`` ``[d, k, *B]`` count (``rows_in`` and a non-zero
     normal) and whether the zero rows, the constants ``0 <= b`` ``[k, *B]``, all hold."""
     nonzero = dot(A, A) > 0  # compiled, ``== 0`` made the whole pass ~2x slower
@@ -216,8 +226,9 @@ def _live_rows(A: Tensor, b: Tensor, tol: Tensor, rows_in: Tensor | None
     return live, torch.where(flat, -b, -math.inf).amax(0) <= tol  # float: see _is_feasible
 
 
-def _restrict(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, a: Tensor, beta: Tensor
-              ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _restrict(
+    u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, a: Tensor, beta: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The problem restricted to the hyperplane ``{a.u = beta}`` (``a`` ``[d, *P]`` unit), in
     the plane's frame ``u = beta a + T^T y``: row ``i`` reads ``(T a_i) y <= b_i - beta a.a_i``
     and the ball becomes ``||y||^2 <= radius^2 - beta^2``. ``u_hat`` ``[d, *P]``, ``A``
@@ -228,13 +239,24 @@ def _restrict(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, a: Tensor, be
     """
     T = _hyperplane_basis(a)
     T_c = T.transpose(0, 1)  # [d, d - 1, *P]
-    return (T, dot(T_c, u_hat.unsqueeze(1)), dot(T_c.unsqueeze(2), A.unsqueeze(1)),
-            b - beta.unsqueeze(0) * dot(A, a.unsqueeze(1)),
-            (radius**2 - beta**2).clamp_min(0).sqrt())
+    return (
+        T,
+        dot(T_c, u_hat.unsqueeze(1)),
+        dot(T_c.unsqueeze(2), A.unsqueeze(1)),
+        b - beta.unsqueeze(0) * dot(A, a.unsqueeze(1)),
+        (radius**2 - beta**2).clamp_min(0).sqrt(),
+    )
 
 
-def _interval(y_hat: Tensor, slope: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
-              rows_in: Tensor, no_row: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _interval(
+    y_hat: Tensor,
+    slope: Tensor,
+    b: Tensor,
+    radius: Tensor,
+    tol: Tensor,
+    rows_in: Tensor,
+    no_row: int,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Project ``y_hat`` ``[*B]`` onto the 1-D set ``{s: slope_i s <= b_i (rows_in), |s| <=
     radius}`` (``slope``, ``b`` ``[k, *B]``). The rows are visited one by one, keeping the tightest
     bounds so far and the rows that set them: a reduction would materialise every row's bound,
@@ -257,15 +279,20 @@ def _interval(y_hat: Tensor, slope: Tensor, b: Tensor, radius: Tensor, tol: Tens
     lo_sphere, hi_sphere = lo < -radius, hi > radius  # a row at the sphere's end counts as the row
     lo, hi = torch.maximum(lo, -radius), torch.minimum(hi, radius)
     below, above = y_hat < lo, (y_hat >= lo) & (y_hat > hi)
-    row = torch.where(below & ~lo_sphere, lo_row,
-                      torch.where(above & ~hi_sphere, hi_row, no_row))
+    row = torch.where(below & ~lo_sphere, lo_row, torch.where(above & ~hi_sphere, hi_row, no_row))
     sphere = (below & lo_sphere) | (above & hi_sphere)
     return y_hat.clamp(lo, hi), row.unsqueeze(0), sphere, feasible & (lo <= hi + tol)
 
 
-def _project(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
-             rows_in: Tensor | None = None, unroll: bool = False
-             ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _project(
+    u_hat: Tensor,
+    A: Tensor,
+    b: Tensor,
+    radius: Tensor,
+    tol: Tensor,
+    rows_in: Tensor | None = None,
+    unroll: bool = False,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Project ``u_hat`` onto ``{A u <= b, ||u|| <= radius}`` exactly (call without autograd).
 
     Component-first: ``u_hat`` ``[d, *B]`` (``d >= 2``), ``A`` ``[d, k, *B]`` with unit or zero
@@ -303,8 +330,15 @@ def _project(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
     else:  # row j's restricted problem has the rows i < j and batch (j, *B)
         i_before_j = _row_index(k, b.dim(), A.device) < _row_index(k, b.dim() - 1, A.device)
         lifted, sub_rows, sub_sphere, sub_ok = _restricted(
-            u_hat.unsqueeze(1), A.unsqueeze(2), b.unsqueeze(1), radius.unsqueeze(0), tol,
-            i_before_j & live.unsqueeze(1), A, b)
+            u_hat.unsqueeze(1),
+            A.unsqueeze(2),
+            b.unsqueeze(1),
+            radius.unsqueeze(0),
+            tol,
+            i_before_j & live.unsqueeze(1),
+            A,
+            b,
+        )
         restricted = [(lifted[:, j], sub_rows[:, j], sub_sphere[j], sub_ok[j]) for j in range(k)]
     # vectors as lists of components: every operation of the loop then has the shape [*B]
     u, rest = list(u), list(rest)
@@ -318,8 +352,9 @@ def _project(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
     return torch.stack(u), torch.stack([first, *rest]), sphere, feasible
 
 
-def _restricted_line(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
-                     live: Tensor, j: int) -> tuple[list[Tensor], Tensor, Tensor, Tensor]:
+def _restricted_line(
+    u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor, live: Tensor, j: int
+) -> tuple[list[Tensor], Tensor, Tensor, Tensor]:
     """:func:`_restricted` for row ``j`` of a plane problem (``d = 2``, unit rows) written on
     ``[*B]`` components, so that it fuses with the rest of the search: the line is
     ``u = b_j a_j + s t_j`` with ``t_j = (-a_j1, a_j0)`` (:func:`_hyperplane_basis`), row
@@ -329,21 +364,33 @@ def _restricted_line(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: T
     slope = [tx * ax[i] + ty * ay[i] for i in range(j)]
     rhs = [b[i] - beta * (ax[i] * ax[j] + ay[i] * ay[j]) for i in range(j)]
     sub_r = (radius**2 - beta**2).clamp_min(0).sqrt()
-    s, rows, sphere, ok = _interval(tx * u_hat[0] + ty * u_hat[1], slope, rhs, sub_r, tol, live,
-                                    len(b))
-    return [beta * ax[j] + s * tx, beta * ay[j] + s * ty], rows, sphere, ok & (
-        beta.abs() <= radius + tol)
+    s, rows, sphere, ok = _interval(
+        tx * u_hat[0] + ty * u_hat[1], slope, rhs, sub_r, tol, live, len(b)
+    )
+    return (
+        [beta * ax[j] + s * tx, beta * ay[j] + s * ty],
+        rows,
+        sphere,
+        ok & (beta.abs() <= radius + tol),
+    )
 
 
-def _restricted(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol: Tensor,
-                rows_in: Tensor, a: Tensor, beta: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _restricted(
+    u_hat: Tensor,
+    A: Tensor,
+    b: Tensor,
+    radius: Tensor,
+    tol: Tensor,
+    rows_in: Tensor,
+    a: Tensor,
+    beta: Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`_project` restricted to the hyperplane(s) ``{a.u = beta}`` (unit ``a``
     ``[d, *P]``, broadcast against the problem): the solution lifted back ``[d, *P]``, its active
     rows ``[d - 1, *P]`` and sphere flag, and whether the restricted set is non-empty."""
     T, y_hat, sub_A, sub_b, sub_r = _restrict(u_hat, A, b, radius, a, beta)
     if len(a) == 2:
-        y, rows, sphere, ok = _interval(y_hat[0], sub_A[0], sub_b, sub_r, tol, rows_in,
-                                        len(sub_b))
+        y, rows, sphere, ok = _interval(y_hat[0], sub_A[0], sub_b, sub_r, tol, rows_in, len(sub_b))
         y = y.unsqueeze(0)
     else:
         y, rows, sphere, ok = _project(y_hat, *_unit_rows(sub_A, sub_b), sub_r, tol, rows_in)
@@ -356,17 +403,20 @@ def _row_index(k: int, trailing: int, device: torch.device) -> Tensor:
     return torch.arange(k, device=device).view(k, *[1] * trailing)
 
 
-def _search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol_unit: float,
-            unroll: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+def _search(
+    u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, tol_unit: float, unroll: bool = False
+) -> tuple[Tensor, Tensor, Tensor]:
     """Active rows ``[d, N]`` (long), ball flags and feasibility ``[N]`` (:func:`_project`
     arguments, the tolerance from its unit)."""
-    _, rows, sphere, feasible = _project(u_hat, A, b, radius, _tolerance(u_hat, radius, tol_unit),
-                                         unroll=unroll)
+    _, rows, sphere, feasible = _project(
+        u_hat, A, b, radius, _tolerance(u_hat, radius, tol_unit), unroll=unroll
+    )
     return rows.long(), sphere, feasible
 
 
-def _slot_rows(A: Tensor, b: Tensor, sets: Tensor, unroll: bool = False
-               ) -> tuple[Sequence[Sequence[Tensor]], Sequence[Tensor], Tensor]:
+def _slot_rows(
+    A: Tensor, b: Tensor, sets: Tensor, unroll: bool = False
+) -> tuple[Sequence[Sequence[Tensor]], Sequence[Tensor], Tensor]:
     """The active rows ``A_S[slot][component]`` (zero on padding), right sides ``b_S[slot]``,
     each ``[N]`` in float64 (the closed forms' dtype: two near-parallel rows divide by det ~
     angle^2 and cancel catastrophically in float32, 1e-2 errors at angle 1e-2), and padding
@@ -391,20 +441,33 @@ def _slot_rows(A: Tensor, b: Tensor, sets: Tensor, unroll: bool = False
                 b_S[s] = torch.where(hit, b[j], b_S[s])
         return [[a.double() for a in row] for row in A_S], [x.double() for x in b_S], pad
     idx = sets.clamp_max(k - 1)
-    A_S = A.unsqueeze(0).expand(slots, d, k, N).gather(
-        2, idx.view(slots, 1, 1, N).expand(slots, d, 1, N)).squeeze(2)
-    return (torch.where(pad.unsqueeze(1), 0, A_S).double(),
-            torch.where(pad, 0, b.gather(0, idx)).double(), pad)
+    A_S = (
+        A.unsqueeze(0)
+        .expand(slots, d, k, N)
+        .gather(2, idx.view(slots, 1, 1, N).expand(slots, d, 1, N))
+        .squeeze(2)
+    )
+    return (
+        torch.where(pad.unsqueeze(1), 0, A_S).double(),
+        torch.where(pad, 0, b.gather(0, idx)).double(),
+        pad,
+    )
 
 
-def _closed_form(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, sets: Tensor,
-                 on_sphere: Tensor, unroll: bool = False, certify: bool = False
-                 ) -> Tensor | tuple[Tensor, Tensor]:
+def _closed_form(
+    u_hat: Tensor,
+    A: Tensor,
+    b: Tensor,
+    radius: Tensor,
+    sets: Tensor,
+    on_sphere: Tensor,
+    unroll: bool = False,
+    certify: bool = False,
+) -> Tensor | tuple[Tensor, Tensor]:
     """The solution ``[d, N]`` of each instance's active set (differentiable), in float64, and
     with ``certify`` its multipliers' sign test (:func:`_active_set_solution`)."""
     A_S, b_S, pad = _slot_rows(A, b, sets, unroll)
-    return _active_set_solution(u_hat.double(), A_S, b_S, pad, on_sphere, radius.double(),
-                                certify)
+    return _active_set_solution(u_hat.double(), A_S, b_S, pad, on_sphere, radius.double(), certify)
 
 
 # The least-violation candidates are component-first like the rest (``[d, C, M]``, instances
@@ -423,8 +486,7 @@ def _solve_square(E: Tensor, e: Tensor) -> Tensor:
     if len(rows) == 2:
         cols = [torch.stack([rows[1][1], -rows[1][0]]), torch.stack([-rows[0][1], rows[0][0]])]
     else:
-        cols = [torch.linalg.cross(rows[(i + 1) % 3], rows[(i + 2) % 3], dim=0)
-                for i in range(3)]
+        cols = [torch.linalg.cross(rows[(i + 1) % 3], rows[(i + 2) % 3], dim=0) for i in range(3)]
     return sum(e[:, i] * col for i, col in enumerate(cols)) / dot(rows[0], cols[0])
 
 
@@ -479,8 +541,11 @@ def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor, ball: b
             c = torch.zeros_like(a0)
         rho = (radius**2 - dot(c, c)).clamp_min(0).sqrt()
         if m == d:  # the tie set is a line: its direction spans E's null space
-            v = (torch.stack([-E[1, :, 0], E[0, :, 0]]) if d == 2
-                 else torch.linalg.cross(E[:, :, 0], E[:, :, 1], dim=0))
+            v = (
+                torch.stack([-E[1, :, 0], E[0, :, 0]])
+                if d == 2
+                else torch.linalg.cross(E[:, :, 0], E[:, :, 1], dim=0)
+            )
             steps = [v, -v]
         else:  # least common value: along minus the first row's normal, within the tie set
             steps = [-(a0 - _row_space_solve(E, dot(E, a0.unsqueeze(2)))) if m > 1 else -a0]
@@ -491,8 +556,9 @@ def _violation_points(A: Tensor, b: Tensor, lin: Tensor, radius: Tensor, ball: b
     return torch.cat(points, 1)
 
 
-def _violation_bound(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Tensor,
-                     chunk_size: int, ball: bool) -> Tensor:
+def _violation_bound(
+    A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Tensor, chunk_size: int, ball: bool
+) -> Tensor:
     """``t`` ``[M]`` at the best of :func:`_violation_points` (``A`` ``[d, k, M]``, ``b``,
     ``lin`` ``[k, M]``): an upper bound on the least violation, equal to it unless the optimum
     is degenerate. A point is first brought into the ball; it counts if it satisfies the
@@ -520,8 +586,15 @@ def _violation_bound(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Ten
 _SECTIONS = 64
 
 
-def _bisect_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Tensor,
-                      hi: Tensor, sections: int = _SECTIONS) -> Tensor:
+def _bisect_violation(
+    A: Tensor,
+    b: Tensor,
+    radius: Tensor,
+    lin: Tensor,
+    tol: Tensor,
+    hi: Tensor,
+    sections: int = _SECTIONS,
+) -> Tensor:
     """The least violation by bisection on ``[0, hi]`` (``hi`` feasible), for the instances
     whose optimum :func:`_violation_bound` missed. Feasibility is monotone in ``t``, so the
     bracket is cut into ``sections`` per round, all tested in one batched :func:`_project`
@@ -531,28 +604,32 @@ def _bisect_violation(A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, tol: Te
     frac = torch.arange(1, sections, dtype=A.dtype, device=A.device).unsqueeze(-1) / sections
     for _ in range(math.ceil(42 / math.log2(sections))):
         t = lo + (hi - lo) * frac  # [sections - 1, n]
-        ok = _project(zero, A.unsqueeze(2), (b.unsqueeze(1) + lin.unsqueeze(1) * t),
-                      radius, tol)[3]
+        ok = _project(zero, A.unsqueeze(2), (b.unsqueeze(1) + lin.unsqueeze(1) * t), radius, tol)[3]
         below = (~ok).sum(0)  # sections known infeasible
         lo, hi = lo + (hi - lo) * below / sections, lo + (hi - lo) * (below + 1) / sections
     return hi
 
 
-def _relaxed_search(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, t: Tensor,
-                    tol: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _relaxed_search(
+    u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, t: Tensor, tol: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
     """:func:`_project` of every instance with its rows relaxed by each ``t[c]`` (``t``, ``tol``
     ``[copies, M]``), as one batched call: active sets ``[d, copies, M]``, sphere flags and
     non-emptiness ``[copies, M]``."""
     copies, M = t.shape
     _, sets, sphere, found = _project(
-        u_hat.repeat(1, copies), A.repeat(1, 1, copies),
-        (b.unsqueeze(1) + lin.unsqueeze(1) * t).flatten(1), radius.repeat(copies), tol.flatten())
+        u_hat.repeat(1, copies),
+        A.repeat(1, 1, copies),
+        (b.unsqueeze(1) + lin.unsqueeze(1) * t).flatten(1),
+        radius.repeat(copies),
+        tol.flatten(),
+    )
     return sets.long().view(len(sets), copies, M), sphere.view(copies, M), found.view(copies, M)
 
 
-def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor,
-                     chunk_size: int, ball: bool
-                     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _least_violation(
+    u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, chunk_size: int, ball: bool
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Search prepared float64 instances (no autograd) and relax the empty ones by the least
     violation: the smallest ``t >= 0`` such that ``A u <= b + t lin, ||u|| <= radius`` is
     feasible (``lin`` ``[k, M]``: each row's relaxation weight, > 0 on the linear rows, 0 on the
@@ -581,30 +658,55 @@ def _least_violation(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: T
     # eager bisection took ~15 ms an instance
     relaxed = torch.where(lin > 0, lin, math.inf).amin(0)
     delta = torch.maximum(4 * fine / relaxed.clamp_max(1), tol / lin.amax(0).clamp_min(1))
-    sets, sphere, found = _relaxed_search(u_hat, A, b, radius, lin,
-                                          torch.stack([torch.zeros_like(hi), hi + 2 * fine,
-                                                       hi - delta]),
-                                          torch.stack([tol, fine, fine]))
+    sets, sphere, found = _relaxed_search(
+        u_hat,
+        A,
+        b,
+        radius,
+        lin,
+        torch.stack([torch.zeros_like(hi), hi + 2 * fine, hi - delta]),
+        torch.stack([tol, fine, fine]),
+    )
     empty = ~found[0]
     t = torch.where(empty, hi + 2 * fine, 0)
-    sets, sphere = torch.where(empty, sets[:, 1], sets[:, 0]), torch.where(empty, sphere[1],
-                                                                            sphere[0])
+    sets, sphere = (
+        torch.where(empty, sets[:, 1], sets[:, 0]),
+        torch.where(empty, sphere[1], sphere[0]),
+    )
     return sets, sphere, empty, t, empty & found[2], fine
 
 
-def _bisected(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, hi: Tensor,
-              fine: Tensor, chunk_size: int) -> tuple[Tensor, Tensor, Tensor]:
+def _bisected(
+    u_hat: Tensor,
+    A: Tensor,
+    b: Tensor,
+    radius: Tensor,
+    lin: Tensor,
+    hi: Tensor,
+    fine: Tensor,
+    chunk_size: int,
+) -> tuple[Tensor, Tensor, Tensor]:
     """The relaxation ``t`` ``[M]`` of the instances :func:`_least_violation` flagged, by
     bisection on ``[0, hi]``, and their relaxed projections' active sets and sphere flags."""
     t, sphere = torch.empty_like(hi), torch.empty_like(hi, dtype=torch.bool)
     sets = hi.new_empty(len(A), len(hi), dtype=torch.long)
     per_part = max(1, _chunk_instances(chunk_size, A.shape[1], len(A)) // _SECTIONS)  # sections
     for part in torch.arange(len(hi)).split(per_part):  # multiply the memory
-        t[part] = _bisect_violation(A[..., part], b[:, part], radius[part], lin[:, part],
-                                    fine[part], hi[part]) + 2 * fine[part]
+        t[part] = (
+            _bisect_violation(
+                A[..., part], b[:, part], radius[part], lin[:, part], fine[part], hi[part]
+            )
+            + 2 * fine[part]
+        )
         part_sets, part_sphere, _ = _relaxed_search(
-            u_hat[:, part], A[..., part], b[:, part], radius[part], lin[:, part],
-            t[part].unsqueeze(0), fine[part].unsqueeze(0))
+            u_hat[:, part],
+            A[..., part],
+            b[:, part],
+            radius[part],
+            lin[:, part],
+            t[part].unsqueeze(0),
+            fine[part].unsqueeze(0),
+        )
         sets[:, part], sphere[part] = part_sets[:, 0], part_sphere[0]
     return t, sets, sphere
 
@@ -615,48 +717,70 @@ def _bisected(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, 
 _REPAIR_BUCKET = 8
 
 
-def _repair(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, chunk_size: int,
-            ball: bool) -> tuple[Tensor, ...]:
+def _repair(
+    u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, lin: Tensor, chunk_size: int, ball: bool
+) -> tuple[Tensor, ...]:
     """Prepared float64 instances solved again: :func:`_least_violation`, then the closed form
     of the (relaxed) projection (differentiable). Returns the solution ``[d, M]``, whether the
     set was empty, the active rows, the sphere flags, ``t``, and (for :func:`_bisected`) which
     ``t`` the certificate rejected and the fine tolerance."""
     with torch.no_grad():
         sets, sphere, empty, t, missed, fine = _least_violation(
-            *(x.detach() for x in (u_hat, A, b, radius)), lin, chunk_size, ball)
+            *(x.detach() for x in (u_hat, A, b, radius)), lin, chunk_size, ball
+        )
     u = _closed_form(u_hat, A, b + t * lin, radius, sets, sphere)
     return u, empty, sets, sphere, t, missed, fine
 
 
-def _gathered(prepared: Sequence[Tensor], relax_weight: Tensor | None, ids: Tensor, k_lin: int
-              ) -> tuple[list[Tensor], Tensor]:
+def _gathered(
+    prepared: Sequence[Tensor], relax_weight: Tensor | None, ids: Tensor, k_lin: int
+) -> tuple[list[Tensor], Tensor]:
     """The prepared instances ``ids`` ``[M]`` in float64, the repair's dtype, and each of their
     rows' relaxation weight ``[k, M]``: ``relax_weight``'s ``[k_lin, N]`` (default 1) on the
     linear rows, 0 on the box's."""
     x = [p[..., ids].double() for p in prepared]
-    weight = (x[2].new_ones(k_lin, len(ids)) if relax_weight is None
-              else relax_weight.detach()[:, ids].double())
+    weight = (
+        x[2].new_ones(k_lin, len(ids))
+        if relax_weight is None
+        else relax_weight.detach()[:, ids].double()
+    )
     return x, torch.cat([weight, weight.new_zeros(x[1].shape[1] - k_lin, len(ids))])
 
 
-def _written(solution: Sequence[Tensor], ids: Tensor, u: Tensor, empty: Tensor, sets: Tensor,
-             sphere: Tensor, relax: Tensor, k: int) -> list[Tensor]:
+def _written(
+    solution: Sequence[Tensor],
+    ids: Tensor,
+    u: Tensor,
+    empty: Tensor,
+    sets: Tensor,
+    sphere: Tensor,
+    relax: Tensor,
+    k: int,
+) -> list[Tensor]:
     """A pass's ``solution`` fields (:class:`QPSolution`'s, flags as int32) with the instances
     ``ids`` ``[M]`` replaced: solution ``u`` ``[d, M]``, ``empty``, active ``sets`` ``[d, M]``
     (``k`` = empty slot), sphere flags and relaxation ``[M]``."""
     action, infeasible, active_rows, norm_active, relaxation = solution
     # written along the pass's layout ([N, d] viewing [d, N]): the outputs then keep one set of
     # strides whether or not a repair ran, so the graphs that read them compile once
-    return [action.T.index_copy(1, ids, u.to(action.dtype)).T,
-            infeasible.index_copy(0, ids, empty.to(infeasible.dtype)),
-            active_rows.index_copy(0, ids, (sets < k).sum(0)),
-            norm_active.index_copy(0, ids, sphere.to(norm_active.dtype)),
-            relaxation.index_copy(0, ids, relax.to(relaxation.dtype))]
+    return [
+        action.T.index_copy(1, ids, u.to(action.dtype)).T,
+        infeasible.index_copy(0, ids, empty.to(infeasible.dtype)),
+        active_rows.index_copy(0, ids, (sets < k).sum(0)),
+        norm_active.index_copy(0, ids, sphere.to(norm_active.dtype)),
+        relaxation.index_copy(0, ids, relax.to(relaxation.dtype)),
+    ]
 
 
-def _repaired(solution: Sequence[Tensor], x: Sequence[Tensor], lin: Tensor, ids: Tensor,
-              real: Tensor, chunk_size: int, ball: bool
-              ) -> tuple[list[Tensor], Tensor, Tensor, Tensor]:
+def _repaired(
+    solution: Sequence[Tensor],
+    x: Sequence[Tensor],
+    lin: Tensor,
+    ids: Tensor,
+    real: Tensor,
+    chunk_size: int,
+    ball: bool,
+) -> tuple[list[Tensor], Tensor, Tensor, Tensor]:
     """:func:`_repair` of the gathered instances ``x`` (:func:`_gathered`, ``ids`` ``[M]``),
     written into a pass's ``solution`` (:func:`_written`): one graph under ``compile`` (with the
     gathers in it too, every loop read them indirectly: ~20% slower). ``real`` ``[M]`` marks the
@@ -667,9 +791,16 @@ def _repaired(solution: Sequence[Tensor], x: Sequence[Tensor], lin: Tensor, ids:
     return _written(solution, ids, u, empty, sets, sphere, t, x[1].shape[1]), missed, t, fine
 
 
-def _bisected_into(solution: Sequence[Tensor], prepared: Sequence[Tensor],
-                   relax_weight: Tensor | None, ids: Tensor, hi: Tensor, fine: Tensor, k_lin: int,
-                   chunk_size: int) -> list[Tensor]:
+def _bisected_into(
+    solution: Sequence[Tensor],
+    prepared: Sequence[Tensor],
+    relax_weight: Tensor | None,
+    ids: Tensor,
+    hi: Tensor,
+    fine: Tensor,
+    k_lin: int,
+    chunk_size: int,
+) -> list[Tensor]:
     """The instances ``ids`` whose least violation :func:`_repaired` missed (degenerate optima,
     rare), by :func:`_bisected` from its bound ``hi``, written into ``solution``."""
     x, lin = _gathered(prepared, relax_weight, ids, k_lin)
@@ -679,8 +810,9 @@ def _bisected_into(solution: Sequence[Tensor], prepared: Sequence[Tensor],
     return _written(solution, ids, u, torch.ones_like(sphere), sets, sphere, t, x[1].shape[1])
 
 
-def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None,
-                      radius: Tensor, bound: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def prepare_instances(
+    u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radius: Tensor, bound: str
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Instances ``[d, N]``, ``[d, k, N]``, ``[k, N]`` (and the mask), ``[N]`` (any strides) as
     contiguous unit rows in their own dtype, the box bound as ``2 d`` more rows (and no sphere):
     ``[d, N]``, ``[d, k', N]``, ``[k', N]``, ``[N]`` (differentiable). Its own graph under
@@ -709,8 +841,9 @@ def prepare_instances(u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | No
     return u_hat.contiguous(), A_c.contiguous(), b_c.contiguous(), r_c.contiguous()
 
 
-def degenerate_instances(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor,
-                         row_mask: Tensor | None = None) -> Tensor:
+def degenerate_instances(
+    u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor, row_mask: Tensor | None = None
+) -> Tensor:
     """Instances ``[N]`` (component-first inputs as :func:`prepare_instances`) that have no
     meaningful answer: a non-finite nominal action or bound, a row with a NaN or infinite
     entry, a NaN or ``-inf`` right side, or a zero row with a negative right side (``0 u <= b <
@@ -718,12 +851,17 @@ def degenerate_instances(u_hat: Tensor, A: Tensor, b: Tensor, radius: Tensor,
     live = torch.ones_like(b, dtype=torch.bool) if row_mask is None else row_mask
     bad_row = (~torch.isfinite(A)).any(0) | torch.isnan(b) | (b == -math.inf)
     zero_row = (A == 0).all(0) & (b < 0)
-    return ((~torch.isfinite(u_hat)).any(0) | ~torch.isfinite(radius) | (radius <= 0)
-            | ((bad_row | zero_row) & live).any(0))
+    return (
+        (~torch.isfinite(u_hat)).any(0)
+        | ~torch.isfinite(radius)
+        | (radius <= 0)
+        | ((bad_row | zero_row) & live).any(0)
+    )
 
 
-def batch_pass(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, unroll: bool = False
-               ) -> tuple[Tensor, ...]:
+def batch_pass(
+    u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, unroll: bool = False
+) -> tuple[Tensor, ...]:
     """The pass over the whole prepared batch (:func:`prepare_instances`), screened and searched
     in its dtype, one graph under ``solve_safety_qp(compile=True)``: :class:`QPSolution`'s fields
     flattened to ``[N, d]`` and ``[N]`` (the action differentiable, in the batch's dtype;
@@ -746,11 +884,18 @@ def batch_pass(u_c: Tensor, A_c: Tensor, b_c: Tensor, r_c: Tensor, unroll: bool 
         u, optimal = _closed_form(u_c, A_c, b_c, r_c, sets, on_sphere, unroll, certify=True)
         with torch.no_grad():
             # the action as returned, feasible to float32 precision (_PRIMAL_TOL_F32)
-            feasible = _is_feasible(u.detach().to(dtype), *x[1:],
-                                    _tolerance(x[0], x[3], _PRIMAL_TOL_F32), unroll)
+            feasible = _is_feasible(
+                u.detach().to(dtype), *x[1:], _tolerance(x[0], x[3], _PRIMAL_TOL_F32), unroll
+            )
             repair = todo & ~(found & optimal & feasible)
-    return (u.T.to(dtype), (~found).int(), (sets < A_c.shape[1]).sum(0), on_sphere.int(),
-            torch.zeros_like(u_c[0]), repair.int())
+    return (
+        u.T.to(dtype),
+        (~found).int(),
+        (sets < A_c.shape[1]).sum(0),
+        on_sphere.int(),
+        torch.zeros_like(u_c[0]),
+        repair.int(),
+    )
 
 
 def _chunk_instances(chunk_size: int, k: int, d: int) -> int:
@@ -802,17 +947,24 @@ def solve_safety_qp(
         raise ValueError(f"u_hat must be float32 or float64, got {u_hat.dtype}")
     batch, d = u_hat.shape[:-1], u_hat.shape[-1]
     if A.shape[:-2] != batch or A.shape[-1] != d or b.shape != A.shape[:-1]:
-        raise ValueError(f"A must be [*B, k, {d}] and b [*B, k] for u_hat {tuple(u_hat.shape)}, "
-                         f"got A {tuple(A.shape)}, b {tuple(b.shape)}")
+        raise ValueError(
+            f"A must be [*B, k, {d}] and b [*B, k] for u_hat {tuple(u_hat.shape)}, "
+            f"got A {tuple(A.shape)}, b {tuple(b.shape)}"
+        )
     if row_mask is not None and (row_mask.shape != b.shape or row_mask.dtype != torch.bool):
-        raise ValueError(f"row_mask must be a bool tensor shaped like b {tuple(b.shape)}, got "
-                         f"{row_mask.dtype} {tuple(row_mask.shape)}")
+        raise ValueError(
+            f"row_mask must be a bool tensor shaped like b {tuple(b.shape)}, got "
+            f"{row_mask.dtype} {tuple(row_mask.shape)}"
+        )
     if bound not in ("norm", "box"):
         raise ValueError(f"bound must be 'norm' or 'box', got {bound!r}")
-    if relax_weight is not None and (relax_weight.shape != b.shape or not bool(
-            (relax_weight > 0).all())):
-        raise ValueError(f"relax_weight must be positive and shaped like b {tuple(b.shape)}, got "
-                         f"{tuple(relax_weight.shape)}")
+    if relax_weight is not None and (
+        relax_weight.shape != b.shape or not bool((relax_weight > 0).all())
+    ):
+        raise ValueError(
+            f"relax_weight must be positive and shaped like b {tuple(b.shape)}, got "
+            f"{tuple(relax_weight.shape)}"
+        )
     if isinstance(a_max, Tensor):
         if (a_max <= 0).any():
             raise ValueError("a_max must be > 0")
@@ -823,17 +975,30 @@ def solve_safety_qp(
         radius = u_hat.new_full((batch.numel(),), a_max)
     N, k_lin = batch.numel(), A.shape[-2]  # explicit shapes: reshape(-1, 0, d) is ambiguous
     # component-first views; prepare_instances copies them into contiguous blocks
-    u_c, A_c, b_c = u_hat.reshape(N, d).T, A.reshape(N, k_lin, d).permute(2, 1, 0), b.reshape(
-        N, k_lin).T
-    mask_c, weight_c = (None if x is None else x.reshape(N, k_lin).T
-                        for x in (row_mask, relax_weight))
+    u_c, A_c, b_c = (
+        u_hat.reshape(N, d).T,
+        A.reshape(N, k_lin, d).permute(2, 1, 0),
+        b.reshape(N, k_lin).T,
+    )
+    mask_c, weight_c = (
+        None if x is None else x.reshape(N, k_lin).T for x in (row_mask, relax_weight)
+    )
     k = k_lin + (2 * d if bound == "box" else 0)
     step = _chunk_instances(chunk_size, k, d)
-    parts = [solve_components(u_c[:, i:i + step], A_c[..., i:i + step], b_c[:, i:i + step],
-                              radius[i:i + step], bound,
-                              None if mask_c is None else mask_c[:, i:i + step], compile,
-                              None if weight_c is None else weight_c[:, i:i + step], chunk_size)
-             for i in range(0, N, step)]
+    parts = [
+        solve_components(
+            u_c[:, i : i + step],
+            A_c[..., i : i + step],
+            b_c[:, i : i + step],
+            radius[i : i + step],
+            bound,
+            None if mask_c is None else mask_c[:, i : i + step],
+            compile,
+            None if weight_c is None else weight_c[:, i : i + step],
+            chunk_size,
+        )
+        for i in range(0, N, step)
+    ]
     fields = (p[0] if len(p) == 1 else torch.cat(p) for p in zip(*parts, strict=True))
     return QPSolution(*(x.reshape(batch + x.shape[1:]) for x in fields))
 
@@ -852,12 +1017,22 @@ def solve_components(
     """:func:`solve_safety_qp` on component-first instances, unchecked: ``u_hat`` ``[d, N]``,
     ``A`` ``[d, k, N]``, ``b``, ``row_mask``, ``relax_weight`` ``[k, N]``, ``radius`` ``[N]``
     (the bound ``a_max``). Returns the solution's fields per instance: ``[N, d]`` and ``[N]``."""
-    prepare, solve = ((compiled(prepare_instances), compiled(batch_pass)) if compile
-                      else (prepare_instances, batch_pass))
+    prepare, solve = (
+        (compiled(prepare_instances), compiled(batch_pass))
+        if compile
+        else (prepare_instances, batch_pass)
+    )
     prepared = prepare(u_hat, A, b, row_mask, radius, bound)
     fields = solve(*prepared, unroll=compile and unrolls(A.shape[1], len(A), bound))
-    return finish(fields, prepared, A.shape[1], relax_weight, chunk_size, compile,
-                  degenerate_instances(u_hat, A, b, radius, row_mask))
+    return finish(
+        fields,
+        prepared,
+        A.shape[1],
+        relax_weight,
+        chunk_size,
+        compile,
+        degenerate_instances(u_hat, A, b, radius, row_mask),
+    )
 
 
 def unrolls(rows: int, d: int, bound: str) -> bool:
@@ -866,8 +1041,12 @@ def unrolls(rows: int, d: int, bound: str) -> bool:
 
 
 def finish(
-    fields: Sequence[Tensor], prepared: Sequence[Tensor], k_lin: int,
-    relax_weight: Tensor | None = None, chunk_size: int = 1 << 20, compile: bool = False,
+    fields: Sequence[Tensor],
+    prepared: Sequence[Tensor],
+    k_lin: int,
+    relax_weight: Tensor | None = None,
+    chunk_size: int = 1 << 20,
+    compile: bool = False,
     degenerate: Tensor | None = None,
 ) -> QPSolution:
     """The :class:`QPSolution` of a pass (:func:`batch_pass`'s ``fields``) over ``prepared``
@@ -899,12 +1078,21 @@ def finish(
             solution, missed, t, fine = run(solution, x, lin, part, part_real, chunk_size, ball)
             redo = missed & part_real  # a padded duplicate's gradient would count twice
             if redo.any():
-                solution = _bisected_into(solution, prepared, relax_weight, part[redo], t[redo],
-                                          fine[redo], k_lin, chunk_size)
+                solution = _bisected_into(
+                    solution,
+                    prepared,
+                    relax_weight,
+                    part[redo],
+                    t[redo],
+                    fine[redo],
+                    k_lin,
+                    chunk_size,
+                )
     action, infeasible, active_rows, norm_active, relaxation = solution
     action, flagged = _bounded(action, prepared, k_lin, degenerate)
-    return QPSolution(action, infeasible.bool() | flagged, active_rows, norm_active.bool(),
-                      relaxation)
+    return QPSolution(
+        action, infeasible.bool() | flagged, active_rows, norm_active.bool(), relaxation
+    )
 
 
 def _outside_bound(action: Tensor, prepared: Sequence[Tensor], k_lin: int) -> Tensor:
@@ -914,14 +1102,15 @@ def _outside_bound(action: Tensor, prepared: Sequence[Tensor], k_lin: int) -> Te
     tol = _tolerance(u_c.detach(), r_c, _PRIMAL_TOL_F32)
     x = action.detach()
     if A_c.shape[1] > k_lin:
-        out = (x.abs() - b_c[k_lin:k_lin + len(A_c)].T).amax(-1) > tol
+        out = (x.abs() - b_c[k_lin : k_lin + len(A_c)].T).amax(-1) > tol
     else:
         out = x.norm(dim=-1) > r_c + tol
     return out | ~torch.isfinite(x).all(-1)
 
 
-def _bounded(action: Tensor, prepared: Sequence[Tensor], k_lin: int, degenerate: Tensor | None
-             ) -> tuple[Tensor, Tensor]:
+def _bounded(
+    action: Tensor, prepared: Sequence[Tensor], k_lin: int, degenerate: Tensor | None
+) -> tuple[Tensor, Tensor]:
     """``action`` ``[N, d]`` brought within the bound (the ball radially, a box's rows by
     clamping) and made finite, and which instances that changed beyond the tolerance."""
     u_c, A_c, b_c, r_c = prepared
@@ -932,7 +1121,7 @@ def _bounded(action: Tensor, prepared: Sequence[Tensor], k_lin: int, degenerate:
     action = torch.where(finite, action, 0)
     outside = _outside_bound(action, prepared, k_lin).unsqueeze(-1)  # else left untouched
     if A_c.shape[1] > k_lin:  # box: the bound is the last 2 d rows, u_i <= b_i, -u_i <= b_i
-        box = b_c[k_lin:k_lin + len(A_c)].T
+        box = b_c[k_lin : k_lin + len(A_c)].T
         scaled = torch.maximum(torch.minimum(action, box), -box)
     else:
         scaled = action * radius / action.detach().norm(dim=-1, keepdim=True).clamp_min(1e-30)

@@ -199,14 +199,17 @@ class _NormSolver:
             # these tiny problems (cf. oxfordcontrol/Clarabel.rs#217): retry without it
             retry = self._run(u_hat, A, b, a_max, equilibrate=False)
             if retry.status in (status.Solved, status.PrimalInfeasible) or sol.status not in (
-                status.AlmostSolved, status.AlmostPrimalInfeasible
+                status.AlmostSolved,
+                status.AlmostPrimalInfeasible,
             ):
                 sol = retry
         if sol.status in (status.PrimalInfeasible, status.AlmostPrimalInfeasible):
             return None
         if sol.status not in (status.Solved, status.AlmostSolved):
-            raise RuntimeError(f"Clarabel ended with status {sol.status} on u_hat={u_hat.tolist()}"
-                               f", A={A.tolist()}, b={b.tolist()}, a_max={a_max}")
+            raise RuntimeError(
+                f"Clarabel ended with status {sol.status} on u_hat={u_hat.tolist()}"
+                f", A={A.tolist()}, b={b.tolist()}, a_max={a_max}"
+            )
         k = A.shape[0]
         z = np.asarray(sol.z)
         x = np.asarray(sol.x, dtype=np.float64)
@@ -281,12 +284,15 @@ def solve_reference(
     if solver not in _BOX_SOLVERS:
         raise ValueError(f"solver must be one of {_BOX_SOLVERS}, got {solver!r}")
     if bound == "norm" and solver != "clarabel":
-        raise ValueError(f"bound='norm' is a second-order cone constraint, which qpsolvers "
-                         f"cannot express and {solver!r} does not support: use solver='clarabel'")
+        raise ValueError(
+            f"bound='norm' is a second-order cone constraint, which qpsolvers "
+            f"cannot express and {solver!r} does not support: use solver='clarabel'"
+        )
     u_hat, A, b = _as_float64(u_hat), _as_float64(A), _as_float64(b)
     if u_hat.ndim != 2 or A.ndim != 3 or A.shape[::2] != u_hat.shape or b.shape != A.shape[:2]:
-        raise ValueError(f"expected u_hat [N, d], A [N, k, d], b [N, k], got {u_hat.shape}, "
-                         f"{A.shape}, {b.shape}")
+        raise ValueError(
+            f"expected u_hat [N, d], A [N, k, d], b [N, k], got {u_hat.shape}, {A.shape}, {b.shape}"
+        )
     N, k, _ = A.shape
     row_norm = np.linalg.norm(A, axis=-1)
     keep = row_norm > 0

@@ -72,9 +72,11 @@ class CBFSafetyFilter(nn.Module):
     ) -> None:
         super().__init__()
         if not a_max > 0 or not action_scale > 0 or drag < 0 or agent_radius < 0:
-            raise ValueError("CBFSafetyFilter needs a_max > 0, action_scale > 0, drag >= 0, "
-                             f"agent_radius >= 0; got {a_max}, {action_scale}, {drag}, "
-                             f"{agent_radius}")
+            raise ValueError(
+                "CBFSafetyFilter needs a_max > 0, action_scale > 0, drag >= 0, "
+                f"agent_radius >= 0; got {a_max}, {action_scale}, {drag}, "
+                f"{agent_radius}"
+            )
         self.agent_radius, self.a_max = agent_radius, a_max
         self.barrier = barrier or BarrierConfig()
         self.arena_half_size = arena_half_size
@@ -103,37 +105,66 @@ class CBFSafetyFilter(nn.Module):
         used.
         """
         if action.shape != position.shape or velocity.shape != position.shape:
-            raise ValueError(f"action, position and velocity must share shape [*B, n, d]; got "
-                             f"{tuple(action.shape)}, {tuple(position.shape)}, "
-                             f"{tuple(velocity.shape)}")
+            raise ValueError(
+                f"action, position and velocity must share shape [*B, n, d]; got "
+                f"{tuple(action.shape)}, {tuple(position.shape)}, "
+                f"{tuple(velocity.shape)}"
+            )
         if action.dtype not in (torch.float32, torch.float64):
-            raise TypeError(f"CBFSafetyFilter needs float32 or float64 actions, got "
-                            f"{action.dtype}: cast the policy's output to the env's float dtype")
+            raise TypeError(
+                f"CBFSafetyFilter needs float32 or float64 actions, got "
+                f"{action.dtype}: cast the policy's output to the env's float dtype"
+            )
         dtype = action.dtype
         *batch, n, d = position.shape
         envs = math.prod(batch)
         # the batch flattened to [envs, ...]; the oldest frame of a perceived-state history
-        flat = [None if x is None else x.reshape(envs, *x.shape[len(batch):])
-                for x in (action, position, velocity, obstacle_position, obstacle_radius,
-                          neighbour_acceleration, noncooperative, neighbour_position,
-                          neighbour_velocity)]
+        flat = [
+            None if x is None else x.reshape(envs, *x.shape[len(batch) :])
+            for x in (
+                action,
+                position,
+                velocity,
+                obstacle_position,
+                obstacle_radius,
+                neighbour_acceleration,
+                noncooperative,
+                neighbour_position,
+                neighbour_velocity,
+            )
+        ]
         flat[7:] = [None if x is None else (x[..., 0, :] if x.dim() > 3 else x) for x in flat[7:]]
-        instances, solve, outputs = ((compiled(_prepared_instances), compiled(batch_pass),
-                                      compiled(_agent_outputs)) if self.compile
-                                     else (_prepared_instances, batch_pass, _agent_outputs))
+        instances, solve, outputs = (
+            (compiled(_prepared_instances), compiled(batch_pass), compiled(_agent_outputs))
+            if self.compile
+            else (_prepared_instances, batch_pass, _agent_outputs)
+        )
         prepared, weight, out_of_domain, degenerate = instances(*flat, self, dtype)
         unroll = self.compile and unrolls(weight.shape[0], d, self.bound)
         fields = solve(*prepared, unroll)
         # repairs what the pass flagged
-        sol = finish(fields, prepared, len(weight), weight, compile=self.compile,
-                     degenerate=degenerate)
-        return outputs(sol.action, prepared[0], sol.infeasible, sol.active_rows, out_of_domain,
-                       tuple(batch), action.dtype)
+        sol = finish(
+            fields, prepared, len(weight), weight, compile=self.compile, degenerate=degenerate
+        )
+        return outputs(
+            sol.action,
+            prepared[0],
+            sol.infeasible,
+            sol.active_rows,
+            out_of_domain,
+            tuple(batch),
+            action.dtype,
+        )
 
 
 def _agent_outputs(
-    action: Tensor, nominal: Tensor, infeasible: Tensor, active_rows: Tensor,
-    out_of_domain: Tensor, batch: tuple[int, ...], dtype: torch.dtype,
+    action: Tensor,
+    nominal: Tensor,
+    infeasible: Tensor,
+    active_rows: Tensor,
+    out_of_domain: Tensor,
+    batch: tuple[int, ...],
+    dtype: torch.dtype,
 ) -> tuple[Tensor, ...]:
     """:meth:`CBFSafetyFilter.forward`'s outputs, each ``[*B, n, ...]``, from the solution's
     agent-major fields (instance ``i * envs + e``: ``action`` ``[N, d]``, flags ``[N]``), the
@@ -147,56 +178,106 @@ def _agent_outputs(
     def per_agent(x: Tensor) -> Tensor:  # [n * envs, ...] agent-major -> [*B, n, ...]
         return x.view(n, -1, *x.shape[1:]).transpose(0, 1).reshape(*batch, n, -1)
 
-    return (per_agent(action).to(dtype), per_agent(intervened),
-            per_agent(correction.detach().float()), per_agent(infeasible),
-            per_agent(active_rows), per_agent(out_of_domain.flatten()))
+    return (
+        per_agent(action).to(dtype),
+        per_agent(intervened),
+        per_agent(correction.detach().float()),
+        per_agent(infeasible),
+        per_agent(active_rows),
+        per_agent(out_of_domain.flatten()),
+    )
 
 
 def _prepared_instances(
-    action: Tensor, position: Tensor, velocity: Tensor, obstacle_position: Tensor | None,
-    obstacle_radius: Tensor | None, neighbour_acceleration: Tensor | None,
-    noncooperative: Tensor | None, neighbour_position: Tensor | None,
-    neighbour_velocity: Tensor | None, shield: CBFSafetyFilter, dtype: torch.dtype,
+    action: Tensor,
+    position: Tensor,
+    velocity: Tensor,
+    obstacle_position: Tensor | None,
+    obstacle_radius: Tensor | None,
+    neighbour_acceleration: Tensor | None,
+    noncooperative: Tensor | None,
+    neighbour_position: Tensor | None,
+    neighbour_velocity: Tensor | None,
+    shield: CBFSafetyFilter,
+    dtype: torch.dtype,
 ) -> tuple[tuple[Tensor, ...], Tensor, Tensor, Tensor]:
     """:func:`_qp_instances` as the solver's search reads them
     (:func:`~safe_marl.safety.qp.prepare_instances`), their relaxation weights,
     ``out_of_domain`` and the degenerate instances: one graph under ``compile``."""
     u, A, b, weight, out_of_domain = _qp_instances(
-        action, position, velocity, obstacle_position, obstacle_radius, neighbour_acceleration,
-        noncooperative, neighbour_position, neighbour_velocity, shield, dtype)
+        action,
+        position,
+        velocity,
+        obstacle_position,
+        obstacle_radius,
+        neighbour_acceleration,
+        noncooperative,
+        neighbour_position,
+        neighbour_velocity,
+        shield,
+        dtype,
+    )
     radius = u.new_full(u.shape[1:], shield.a_max)
-    return (prepare_instances(u, A, b, None, radius, shield.bound), weight, out_of_domain,
-            degenerate_instances(u, A, b, radius))
+    return (
+        prepare_instances(u, A, b, None, radius, shield.bound),
+        weight,
+        out_of_domain,
+        degenerate_instances(u, A, b, radius),
+    )
 
 
 def _qp_instances(
-    action: Tensor, position: Tensor, velocity: Tensor, obstacle_position: Tensor | None,
-    obstacle_radius: Tensor | None, neighbour_acceleration: Tensor | None,
-    noncooperative: Tensor | None, neighbour_position: Tensor | None,
-    neighbour_velocity: Tensor | None, shield: CBFSafetyFilter, dtype: torch.dtype,
+    action: Tensor,
+    position: Tensor,
+    velocity: Tensor,
+    obstacle_position: Tensor | None,
+    obstacle_radius: Tensor | None,
+    neighbour_acceleration: Tensor | None,
+    noncooperative: Tensor | None,
+    neighbour_position: Tensor | None,
+    neighbour_velocity: Tensor | None,
+    shield: CBFSafetyFilter,
+    dtype: torch.dtype,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The QP instances of ``envs`` flattened envs (agent vectors ``[envs, n, d]``, see
     :meth:`CBFSafetyFilter.forward`) component-first, agent-major (instance ``i * envs + e`` is
     agent ``i`` of env ``e``): nominal actions ``[d, N]``, rows on the action ``[d, K, N]``,
     right sides and relaxation weights ``[K, N]``, and ``out_of_domain`` ``[n, envs]``. One graph
     under ``compile``: inputs are read once, transposed, and every row is computed in place."""
+
     def vectors(x: Tensor | None, trailing: int = 2) -> Tensor | None:
         return None if x is None else to_components(x.to(dtype), trailing)
 
     A, b, weight, out_of_domain = component_rows(
-        vectors(position), vectors(velocity), shield.agent_radius,
-        shield.action_scale * shield.a_max, shield.barrier, vectors(obstacle_position),
-        vectors(obstacle_radius, 1), shield.arena_half_size, vectors(neighbour_acceleration),
+        vectors(position),
+        vectors(velocity),
+        shield.agent_radius,
+        shield.action_scale * shield.a_max,
+        shield.barrier,
+        vectors(obstacle_position),
+        vectors(obstacle_radius, 1),
+        shield.arena_half_size,
+        vectors(neighbour_acceleration),
         None if noncooperative is None else to_components(noncooperative.squeeze(-1), 1),
-        vectors(neighbour_position), vectors(neighbour_velocity))
+        vectors(neighbour_position),
+        vectors(neighbour_velocity),
+    )
     if shield.drag:
         b = b + shield.drag * dot(A, to_components(velocity.to(dtype), 2).unsqueeze(1))
     # the bound first, as the env applies it: "intervened" then means a barrier acted
     nominal = action.to(dtype)
-    nominal = (clip_to_norm(nominal, shield.a_max) if shield.bound == "norm"
-               else nominal.clamp(-shield.a_max, shield.a_max))
-    return (to_components(nominal, 2).flatten(1), (shield.action_scale * A).flatten(2),
-            b.flatten(1), weight.flatten(1), out_of_domain)
+    nominal = (
+        clip_to_norm(nominal, shield.a_max)
+        if shield.bound == "norm"
+        else nominal.clamp(-shield.a_max, shield.a_max)
+    )
+    return (
+        to_components(nominal, 2).flatten(1),
+        (shield.action_scale * A).flatten(2),
+        b.flatten(1),
+        weight.flatten(1),
+        out_of_domain,
+    )
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:
@@ -227,17 +308,20 @@ def filter_keys(
     if obstacle_position_key is not None:
         in_keys["obstacle_position"] = obstacle_position_key
         in_keys["obstacle_radius"] = obstacle_radius_key
-    optional = {"neighbour_acceleration": neighbour_acceleration_key,
-                "noncooperative": noncooperative_key,
-                "neighbour_position": neighbour_position_key,
-                "neighbour_velocity": neighbour_velocity_key}
+    optional = {
+        "neighbour_acceleration": neighbour_acceleration_key,
+        "noncooperative": noncooperative_key,
+        "neighbour_position": neighbour_position_key,
+        "neighbour_velocity": neighbour_velocity_key,
+    }
     in_keys.update({name: key for name, key in optional.items() if key is not None})
     group = _group(action_key)
     return in_keys, [out_action_key or action_key] + [(*group, name) for name in DIAGNOSTICS]
 
 
-def make_safety_module(safety_filter: CBFSafetyFilter, **keys: NestedKey | None
-                       ) -> TensorDictModule:
+def make_safety_module(
+    safety_filter: CBFSafetyFilter, **keys: NestedKey | None
+) -> TensorDictModule:
     """The filter as a ``TensorDictModule`` reading and writing the keys of
     :func:`filter_keys` (its keyword arguments).
 
@@ -272,12 +356,15 @@ class CBFShield(Transform):
         **state_keys: NestedKey | None,
     ) -> None:
         # lists, not bare tuples: a tuple key would be split into several keys
-        super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key],
-                         out_keys_inv=[action_key])
+        super().__init__(
+            in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key]
+        )
         self.action_key = action_key
         group = _group(action_key)
-        self.nominal_key, self.applied_key = (*group, "shield_nominal_action"), \
-            (*group, "shield_action")
+        self.nominal_key, self.applied_key = (
+            (*group, "shield_nominal_action"),
+            (*group, "shield_action"),
+        )
         self.diagnostic_keys = [(*group, name) for name in DIAGNOSTICS]
         self.safety_filter = safety_filter
         # the filter is called directly, not through make_safety_module's TensorDictModule: that
@@ -293,35 +380,39 @@ class CBFShield(Transform):
         """Every key the shield was given must exist: a missing one would switch a barrier off."""
         for name, key in {"action": self.action_key, **self.filter_in_keys}.items():
             if _as_tuple(key) not in present:
-                raise KeyError(f"CBFShield's {name} key {key!r} is not in the {where}; it has "
-                               f"{sorted(map(str, present))}")
+                raise KeyError(
+                    f"CBFShield's {name} key {key!r} is not in the {where}; it has "
+                    f"{sorted(map(str, present))}"
+                )
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         self._check_keys({_as_tuple(k) for k in tensordict.keys(True, True)}, "tensordict")
         tensordict.set(self.nominal_key, tensordict.get(self.action_key))
         with torch.no_grad():
-            outputs = self.safety_filter(**{name: tensordict.get(key)
-                                            for name, key in self.filter_in_keys.items()})
+            outputs = self.safety_filter(
+                **{name: tensordict.get(key) for name, key in self.filter_in_keys.items()}
+            )
         for key, value in zip(self.filter_out_keys, outputs, strict=True):
             tensordict.set(key, value)
         return tensordict.set(self.applied_key, tensordict.get(self.action_key))
 
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
-              ) -> TensorDictBase:
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         for key in self.recorded_keys:
             next_tensordict.set(key, tensordict.get(key))
         return next_tensordict
 
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
-               ) -> TensorDictBase:
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
         for key, spec in self._recorded_specs().items():
             tensordict_reset.set(key, spec.zero())
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         specs = [observation_spec, self.parent.full_action_spec, self.parent.full_state_spec]
-        self._check_keys({_as_tuple(k) for spec in specs for k in spec.keys(True, True)},
-                         "env's specs")
+        self._check_keys(
+            {_as_tuple(k) for spec in specs for k in spec.keys(True, True)}, "env's specs"
+        )
         for key, spec in self._recorded_specs().items():
             observation_spec[key] = spec
         return observation_spec
@@ -330,20 +421,26 @@ class CBFShield(Transform):
         action_spec = self.parent.full_action_spec[self.action_key]
         shape, device = action_spec.shape, action_spec.device
         flag_shape = (*shape[:-1], 1)
-        specs = {key: Unbounded(shape, device=device, dtype=action_spec.dtype)
-                 for key in (self.nominal_key, self.applied_key)}
+        specs = {
+            key: Unbounded(shape, device=device, dtype=action_spec.dtype)
+            for key in (self.nominal_key, self.applied_key)
+        }
         for key, dtype in zip(self.diagnostic_keys, DIAGNOSTICS.values(), strict=True):
-            specs[key] = (Binary(n=1, shape=flag_shape, device=device, dtype=dtype)
-                          if dtype is torch.bool
-                          else Unbounded(flag_shape, device=device, dtype=dtype))
+            specs[key] = (
+                Binary(n=1, shape=flag_shape, device=device, dtype=dtype)
+                if dtype is torch.bool
+                else Unbounded(flag_shape, device=device, dtype=dtype)
+            )
         return specs
 
 
 def delayed_states(
     delay: int,
     state_keys: Sequence[NestedKey] = (("agents", "position"), ("agents", "velocity")),
-    out_keys: Sequence[NestedKey] = (("agents", "perceived_position"),
-                                     ("agents", "perceived_velocity")),
+    out_keys: Sequence[NestedKey] = (
+        ("agents", "perceived_position"),
+        ("agents", "perceived_velocity"),
+    ),
 ) -> Compose:
     """Transforms that record the last ``delay + 1`` frames of each state entry at
     ``out_keys`` (``[*B, n, delay + 1, d]``, oldest first, the first frame repeated after a
@@ -354,6 +451,7 @@ def delayed_states(
     if delay < 0:
         raise ValueError(f"delay must be >= 0 steps, got {delay}")
     state_keys, out_keys = list(state_keys), list(out_keys)
-    return Compose(UnsqueezeTransform(-2, in_keys=state_keys, out_keys=out_keys),
-                   CatFrames(N=delay + 1, dim=-2, in_keys=out_keys, out_keys=out_keys,
-                             reset_key="_reset"))
+    return Compose(
+        UnsqueezeTransform(-2, in_keys=state_keys, out_keys=out_keys),
+        CatFrames(N=delay + 1, dim=-2, in_keys=out_keys, out_keys=out_keys, reset_key="_reset"),
+    )

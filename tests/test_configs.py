@@ -1,0 +1,59 @@
+"""Every Hydra config composes in-process, builds its objects and fails fast on bad values."""
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize
+
+from safe_marl.algorithms import make_maddpg
+from safe_marl.builders import make_differentiable_shield, make_env
+from safe_marl.config import Config, register_configs, to_config
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+register_configs()
+
+
+def composed(*overrides: str) -> Config:
+    with initialize(config_path="../conf", version_base=None):
+        return to_config(compose("config", overrides=list(overrides)))
+
+
+@pytest.mark.parametrize("experiment", sorted(p.stem for p in (CONF / "experiment").glob("*.yaml")))
+def test_every_experiment_composes_and_builds(experiment):
+    cfg = composed(f"+experiment={experiment}", "shield.differentiable=false")
+    env = make_env(cfg.env, cfg.shield, 2, cfg.seed)
+    safety = make_differentiable_shield(cfg.env, cfg.shield) if cfg.shield.enabled else None
+    algo = make_maddpg(env, cfg.algorithm, safety)
+    td = algo.explore(env.reset())
+    assert env.step(td)["next", "agents", "reward"].shape == (2, cfg.env.n_agents, 1)
+
+
+def test_the_yaml_groups_hold_no_second_copy_of_the_defaults():
+    """The dataclasses are the one source of every default; the shield's links to the env's
+    settings are the only values the YAML sets."""
+    cfg, default = composed(), Config()
+    linked = {"sensing_radius": cfg.env.sensing_radius}
+    assert cfg.shield.barrier == dataclasses.replace(default.shield.barrier, **linked)
+    assert dataclasses.replace(cfg, shield=default.shield) == default
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("algorithm.lrr=0.1", "lrr"),
+        ("algorithm.lr=-0.1", "algorithm.lr"),
+        ("env.d_s=-0.1", "d_s"),
+        ("shield.learn_from=foo", "learn_from"),
+        ("shield.barrier.gamma=inf", "gamma"),
+    ],
+)
+def test_invalid_config_fails_fast(override, message):
+    with pytest.raises(Exception, match=message):
+        composed("+experiment=patrol_cbf", override)
+
+
+def test_a_box_bound_is_refused_for_the_patrol_env():
+    cfg = composed("+experiment=patrol_cbf", "shield.bound=box")
+    with pytest.raises(ValueError, match="shield.bound"):
+        make_env(cfg.env, cfg.shield, 2, 0)
