@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from safe_marl import bench
+from safe_marl.experiments import bench
 
 pytestmark = pytest.mark.slow  # the bench runs every part once
 

@@ -8,9 +8,9 @@ from safe_marl.builders import make_env
 from safe_marl.config import ShieldConfig
 from safe_marl.controllers import go_to_target, make_go_to_target_policy
 from safe_marl.envs import PatrolConfig
+from safe_marl.experiments.stress import task_cost
 from safe_marl.safety import BarrierConfig
 from safe_marl.safety.barriers import braking_bound
-from safe_marl.stress import task_cost
 
 DT, BETA = 0.1, 0.5
 

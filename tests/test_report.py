@@ -1,4 +1,4 @@
-"""safe_marl.report on small synthetic multirun folders with hand-checked numbers."""
+"""safe_marl.experiments.report on small synthetic multirun folders with hand-checked numbers."""
 
 import csv
 from pathlib import Path
@@ -9,7 +9,7 @@ import torch
 from omegaconf import OmegaConf
 
 from safe_marl.envs import PatrolConfig, PatrolEnv
-from safe_marl.report import (
+from safe_marl.experiments.report import (
     load_runs,
     moving_average,
     reward_curves,

@@ -10,10 +10,10 @@ from torchrl.envs.utils import check_env_specs
 
 from safe_marl.components import clip_to_norm
 from safe_marl.envs import PatrolEnv
+from safe_marl.experiments.stress import measure, stress_configs
 from safe_marl.safety import BarrierConfig, CBFSafetyFilter, CBFShield, make_safety_module
 from safe_marl.safety.barriers import noncooperative_barrier, pair_barrier, wall_barrier
 from safe_marl.safety.constraints import collision_rows
-from safe_marl.stress import measure, stress_configs
 
 
 def patrol_filter(env: PatrolEnv, **barrier) -> CBFSafetyFilter:
@@ -270,7 +270,7 @@ def test_safety_module_is_differentiable_end_to_end():
 # ---------------------------------------------------------------- measured safety
 @pytest.mark.parametrize("n_agents", [2, 6])
 def test_adversarial_nominal_actions_never_violate(n_agents):
-    """CI-sized version of ``python -m safe_marl.stress`` (>= 50,000 agent-steps in total)."""
+    """CI-sized ``python -m safe_marl.experiments.stress`` (>= 50,000 agent-steps in total)."""
     barrier = BarrierConfig()
     shielded_run = measure(
         *stress_configs(n_agents, True, barrier), "nearest", 25_000, num_envs=256, seed=7

@@ -129,8 +129,8 @@ def sampled_data_margin(barrier: str, a_max: float, dt: float) -> float:
     after ``dt`` differ by at most ``(2 A_rel) dt^2 / 2 = 2 a_max dt^2`` (obstacles and walls:
     half of that). Enlarging every required distance by this much keeps the sampled system's
     one-step excursion outside the continuous-time safe set away from ``d_s``; the adversarial
-    measurement in ``python -m safe_marl.stress`` checks it. The ``"discrete"`` barrier is exact
-    for the sampled system and gets 0.
+    measurement in ``python -m safe_marl.experiments.stress`` checks it. The ``"discrete"``
+    barrier is exact for the sampled system and gets 0.
     """
     return 0.0 if barrier == "discrete" else 2 * a_max * dt**2
 

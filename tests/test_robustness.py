@@ -8,13 +8,19 @@ from tensordict import TensorDict
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
-from safe_marl.beyond import OPEN_SPACE, PAPER, markdown, minimal_radius, prediction_error
 from safe_marl.builders import make_env
 from safe_marl.config import ShieldConfig
 from safe_marl.envs import PatrolConfig, PatrolEnv, patrol_task
+from safe_marl.experiments.robustness import (
+    OPEN_SPACE,
+    PAPER,
+    markdown,
+    minimal_radius,
+    prediction_error,
+)
+from safe_marl.experiments.stress import measure
 from safe_marl.safety import BarrierConfig, collision_rows, delayed_states
 from safe_marl.safety.barriers import noncooperative_barrier
-from safe_marl.stress import measure
 
 PURSUIT = dict(n_agents=3, checkin_agents=[0], noncooperative_agents=[2])
 
@@ -127,7 +133,7 @@ def test_delayed_states_keep_frames_and_the_shield_reads_the_oldest():
 
 
 def test_delay_is_measured_and_prediction_plus_margin_restores_safety():
-    """CI-sized version of ``python -m safe_marl.beyond --parts delay``."""
+    """CI-sized version of ``python -m safe_marl.experiments.robustness --parts delay``."""
     error = prediction_error(2, PatrolConfig())
     env = PatrolConfig(n_agents=4, checkin_agents=[0], start_clearance=0.05 + error, **OPEN_SPACE)
     # 32 envs: 20,480 agent-steps span whole episodes (speeds, and delay errors, grow late)
@@ -150,7 +156,7 @@ def test_delay_is_measured_and_prediction_plus_margin_restores_safety():
 
 
 def test_noncooperative_barrier_stops_a_pursuer_the_cooperative_split_does_not():
-    """CI-sized version of ``python -m safe_marl.beyond --parts adversary`` (open space)."""
+    """CI-sized ``python -m safe_marl.experiments.robustness --parts adversary`` (open space)."""
     env = PatrolConfig(noncooperative_a_max=0.45, **PURSUIT, **OPEN_SPACE)
     runs = {
         nc: measure(

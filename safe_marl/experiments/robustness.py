@@ -1,11 +1,11 @@
 """Beyond the paper: non-cooperative pursuers, sensing radius and sensing delay.
 
-    python -m safe_marl.beyond [--parts adversary radius delay] [--agent-steps 100000]
+    python -m safe_marl.experiments.robustness [--parts adversary radius delay]
 
-Every row runs :func:`safe_marl.stress.measure` (nominal actions that attack the nearest
+Every row runs :func:`safe_marl.experiments.stress.measure` (nominal actions that attack the nearest
 entity, or random ones; violating agent-steps of the cooperative agents by kind). Prints the
 tables, writes ``beyond.json`` and ``beyond.md`` into ``--out`` (default ``outputs/paper``).
-The derived bounds they are checked against are in the README ("Beyond the paper").
+The derived bounds they are checked against are in ``docs/beyond.md``.
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ import torch
 
 from safe_marl.config import ShieldConfig
 from safe_marl.envs import PatrolConfig
+from safe_marl.experiments.stress import measure
 from safe_marl.safety import BarrierConfig
 from safe_marl.safety.constraints import sampled_data_margin
-from safe_marl.stress import measure
 
 #: open space: a wall 100 away from the 2 x 2 (3 x 3 for long delays) spawn area, no obstacles
 OPEN_SPACE = dict(n_obstacles=0, obstacle_positions=[], arena_half_size=100.0, spawn_half_size=1.5)
@@ -200,7 +200,7 @@ def markdown(rows: list[dict]) -> str:
     lines = [
         "# Beyond the paper: pursuers, sensing radius, sensing delay",
         "",
-        "Produced by `python -m safe_marl.beyond`; counts are agent-steps of the "
+        "Produced by `python -m safe_marl.experiments.robustness`; counts are agent-steps of the "
         "cooperative agents whose gap to the named kind is <= d_s = 0.075.",
         "",
     ]

@@ -1,8 +1,8 @@
 """Adversarial safety check: violations of PatrolEnv with and without the CBF shield.
 
-    python -m safe_marl.stress --agent-steps 1000000
-    python -m safe_marl.stress --grid             # every gain x agents x layout x policy
-    python -m safe_marl.stress --liveness         # what the shield leaves of the task
+    python -m safe_marl.experiments.stress --agent-steps 1000000
+    python -m safe_marl.experiments.stress --grid      # every gain x agents x layout x policy
+    python -m safe_marl.experiments.stress --liveness  # what the shield leaves of the task
 
 Nominal policies (:data:`POLICIES`): ``nearest`` (every agent accelerates at ``a_max`` toward its
 nearest agent or obstacle), ``wall`` (at ``a_max`` toward its nearest wall), ``random`` (uniform

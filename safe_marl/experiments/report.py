@@ -1,6 +1,6 @@
 """The paper's Table I and Figs. 4-7 from a Hydra multirun of ``train.py``.
 
-    python -m safe_marl.report <multirun folder> [--window 100] [--out DIR]
+    python -m safe_marl.experiments.report <multirun folder> [--window 100] [--out DIR]
 
 Reads every run's ``.hydra/config.yaml``, ``episodes.csv`` and ``final_eval.pt`` and writes
 ``report.md``, ``fig4_reward.png``, ``fig5_trajectories.png``, ``fig6_segment_agents.png`` and

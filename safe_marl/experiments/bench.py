@@ -1,8 +1,8 @@
 """Benchmarks, measured side by side in one process (warm-up, repeats, median).
 
-    python -m safe_marl.bench                          # every part, full sizes
-    python -m safe_marl.bench --quick                  # about a minute
-    python -m safe_marl.bench --parts shield scaling   # some parts
+    python -m safe_marl.experiments.bench                          # every part, full sizes
+    python -m safe_marl.experiments.bench --quick                  # about a minute
+    python -m safe_marl.experiments.bench --parts shield scaling   # some parts
 
 Parts: ``shield`` (our batched QP next to per-instance ``qpsolvers`` backends and the batched
 ``qpth``), ``env`` (``PatrolEnv`` next to VMAS ``navigation``, with and without ``CBFShield``),
