@@ -226,12 +226,14 @@ def task_cost(
     )
 
 
-def liveness_configs(n_agents: int) -> PatrolConfig:
+def liveness_configs(n_agents: int, obstacles: bool = True) -> PatrolConfig:
     """The task-cost envs: the paper's patrol task (2 agents) or the swarm (agent 0 checks in,
-    as ``+experiment=swarm_cbf``)."""
+    as ``+experiment=swarm_cbf``); ``obstacles=False`` removes the obstacles, so that what the
+    shield costs apart from detours shows."""
+    layout = {} if obstacles else dict(n_obstacles=0, obstacle_positions=[])
     if n_agents == 2:
-        return PatrolConfig()
-    return PatrolConfig(n_agents=n_agents, checkin_agents=[0], start_clearance=0.02)
+        return PatrolConfig(**layout)
+    return PatrolConfig(n_agents=n_agents, checkin_agents=[0], start_clearance=0.02, **layout)
 
 
 def stress_configs(
@@ -279,6 +281,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         help="measure what the shield leaves of the task instead (task_cost)",
     )
     parser.add_argument("--episodes", type=int, default=200, help="episodes per liveness row")
+    parser.add_argument("--no-obstacles", action="store_true", help="liveness without obstacles")
     parser.add_argument("--gamma", type=float, default=BarrierConfig.gamma)
     parser.add_argument(
         "--margin",
@@ -369,7 +372,7 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
         for policy in policies:
             for shield in ([False] if not args.no_baseline else []) + [True]:
                 r = task_cost(
-                    liveness_configs(n),
+                    liveness_configs(n, not args.no_obstacles),
                     ShieldConfig(enabled=shield, barrier=barrier),
                     policy,
                     args.episodes,
