@@ -16,6 +16,5 @@ def compiled(fn: Callable[..., object]) -> Callable[..., object]:
     # first change): more than dynamo's default of 8, past which it would silently run eagerly
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
     # inductor splits kernels past 64 nodes (its default): the QP's unrolled search (~1,000
-    # elementwise nodes on [N] at 8 rows) then passes its intermediates through memory between
-    # ~10 loops; fused into one loop they stay in registers (~10x faster at 65,536 instances)
+    # elementwise nodes) would pass its intermediates through memory instead of registers
     return torch.compile(fn, options={"max_fusion_size": 512})

@@ -1,15 +1,14 @@
 """Tensor helpers shared by the env, the barrier rows and the QP (the safety package depends on
 nothing else of this project).
 
-Component-first vector helpers:
-
 Vectors are ``[d, ...]`` (the component dimension first, batch dimensions last): every operation
 is then elementwise on large contiguous blocks, which is several times faster on CPU than tiny
 trailing dimensions, eager or compiled (``torch.compile`` fuses such code into vectorised loops
 over the batch; with ``[..., d]`` its innermost loops run over 2 or 3 elements: scalar code).
 
 Compiled code built on these keeps bool tensors out of memory: inductor (torch 2.13, CPU) stores
-and loads them element by element (an ``[8, 8192]`` bool output took 0.9 ms, int32 0.02 ms).
+and loads them element by element (docs/performance.md), so masks are folded into values and
+flags are kept as integers.
 """
 
 from __future__ import annotations

@@ -94,7 +94,7 @@ class Config:
     seed: int = 0
     device: str = "cpu"
     #: torch intra-op threads; 1 is fastest for these small tensors and lets sweeps run one
-    #: job per core (2 threads on a busy 2-core machine were 80x slower per tanh)
+    #: job per core (docs/performance.md)
     threads: int = 1
     #: a previous run folder to continue from (its checkpoint; the replay buffer is not saved)
     resume: str | None = None

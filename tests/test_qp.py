@@ -20,8 +20,8 @@ infeasible needs our action to violate the (float64, normalised) instance by at 
 
 Accuracy limit of qp.py found here: accepting candidates feasible within the tolerance bounds the
 error near two rows at an angle ``a`` only by ``tol / a`` (``~5e-6`` at ``a = 1e-3``): the seeded
-"near_parallel" sweep measures 5.7e-7. (float32 inputs are solved in float64 since near-parallel
-rows cancelled catastrophically in float32.)
+"near_parallel" sweep measures 5.7e-7. (A float32 instance is searched in float32 and its active
+rows are solved in float64: near-parallel rows cancel catastrophically in float32.)
 """
 
 from __future__ import annotations

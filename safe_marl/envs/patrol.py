@@ -69,7 +69,7 @@ class PatrolEnv(EnvBase):
         self.is_noncooperative[list(cfg.noncooperative_agents)] = True
         fixed = cfg.obstacle_positions if not cfg.random_obstacles else [[0.0] * d] * m
         # batch-innermost in memory (safe_marl.components): the compiled step and the shield
-        # then read contiguous [d, n, envs] blocks; 2x faster observations at 4,096 envs
+        # then read contiguous [d, n, envs] blocks
         self.obstacle_position = component_first(
             torch.tensor(fixed, **f).reshape(m, d).expand(num_envs, m, d), 2
         )

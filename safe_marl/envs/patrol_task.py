@@ -215,8 +215,8 @@ def _place_discs(
     Each disc takes the first clear one of up to ``tries`` uniform draws, drawn
     :data:`_DRAWS_AT_ONCE` at a time (still uniform on the clear region). The gaps
     ``[batch, draws, k]`` are summed component by component: as ``[batch, draws, k, d]``
-    broadcasts these small eager operations ran over 2 or 3 trailing elements at a time, and one
-    draw per round cost a host sync per round (~1.2 ms for 400 envs' new waypoints)."""
+    broadcasts these small eager operations would run over 2 or 3 trailing elements at a time,
+    and one draw per round would cost a host sync per round."""
     batch, first, d = placed_p.shape
     placed = list(placed_p.movedim(-1, 0))  # components, each [batch, k]
     ok = torch.ones(batch, dtype=torch.bool, device=placed_p.device)

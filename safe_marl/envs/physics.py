@@ -77,7 +77,7 @@ def violations(
     each agent-obstacle and agent-wall pair once. Reduced pairs-first (``[n, k, *B]``, outputs
     batch-innermost, see :mod:`safe_marl.components`).
     """
-    # pairs-first 0/1 integers [n, k, *B]: inductor reduces bool tensors element by element
+    # pairs-first 0/1 integers [n, k, *B]: bool tensors compile badly (safe_marl.components)
     close = [pairs_first((g <= d_s).int()) for g in (gap_agents, gap_obstacles, gap_walls)]
     n = gap_agents.shape[-1]
     above_diagonal = torch.ones(n, n, dtype=torch.int, device=gap_agents.device).triu(1)

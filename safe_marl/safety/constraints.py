@@ -4,12 +4,12 @@ Each agent gets, from *local* information only (entities within ``sensing_radius
 only the ``k_nearest``), one row per neighbour agent (cooperative CBF, eq. 16), per obstacle
 (non-cooperative CBF, eq. 21) and per wall. The rows of all agents are stacked as
 ``A [*B, n, K, d]``, ``b [*B, n, K]``, ready for the batched QP; a row an agent does not see is
-the always-true ``0 a <= 1`` (no separate mask: compiled, bool tensors in memory cost ~40x their
-float equivalent, see :mod:`~safe_marl.safety.components`).
+the always-true ``0 a <= 1`` (no separate mask: bool tensors compile badly, see
+:mod:`safe_marl.components`).
 
 They are built component-first, ``A [d, K, n, *B]`` (:func:`component_rows`, the layout of
-:mod:`~safe_marl.safety.components`): compiled, the ``[*B, n, K, d]`` version ran as ~20 loops
-whose innermost dimensions held 2 to 8 elements (scalar code, 3.2 ms for 4,096 two-agent envs).
+:mod:`safe_marl.components`), so that compiled loops run over the batch, not over 2 to 8
+trailing elements.
 """
 
 from __future__ import annotations

@@ -57,10 +57,8 @@ _TOL = {torch.float64: 1e-9, torch.float32: 2e-5}
 _PRIMAL_TOL_F32 = 1e-6
 #: Gram determinant below which a row subset counts as linearly dependent
 _MIN_DET = {torch.float64: 1e-12, torch.float32: 1e-7}
-#: most rows (with the box's) whose plane search ``compile=True`` unrolls. Measured at 65,536
-#: instances, float32 (compile, call): 8 rows ~45 s, ~27 ms; 12 rows (8 and the box) ~110 s,
-#: ~126 ms against ~390 ms batched; 16 rows ~155 s, ~320 ms: past 12 the kernel no longer fuses
-#: into one loop and gcc's time grows with its size
+#: most rows (with the box's) whose plane search ``compile=True`` unrolls: past 12 the kernel
+#: no longer fuses into one loop and its compile time grows with its size (docs/performance.md)
 _UNROLL_ROWS = 12
 
 
@@ -75,14 +73,14 @@ class QPSolution(NamedTuple):
     relaxation: Tensor
 
 
-# Internally vectors are component-first (:mod:`safe_marl.safety.components`): ``[d, ...]``,
+# Internally vectors are component-first (:mod:`safe_marl.components`): ``[d, ...]``,
 # row sets ``[slot, d, ...]``.
 
 
 # The closed form and its certificate index rows as ``A_S[slot][component]``, each ``[N]``: under
 # ``torch.compile`` every operation then has the batch's shape and the whole pass is one loop
-# over the batch (with ``[slot, d, N]`` tensors it was a dozen loops through memory, 1.8 ms at
-# 8,192 instances); eager, the ``[slot, d, N]`` tensor of a gather is indexed the same way.
+# over the batch (``[slot, d, N]`` tensors would be a dozen loops through memory); eager, the
+# ``[slot, d, N]`` tensor of a gather is indexed the same way.
 
 
 def _gram(A_S: Sequence[Sequence[Tensor]], pad: Sequence[Tensor]) -> list[list[Tensor]]:
@@ -133,8 +131,8 @@ def _active_set_solution(
     is a non-negative combination of the active rows and (if active) the sphere's normal, with
     the rows independent of each other and of the normal. Off the sphere ``u_hat - u = A_S^T
     lam``; on it ``u = c + s w`` (``c = A_S^T nu``) gives ``u_hat - u = A_S^T (lam - m nu) + m
-    u`` with ``m = (1 - s) / s``: the multipliers fall out of the closed form (a second Gram
-    system took ~0.2 ms of the pass at 8,192 instances).
+    u`` with ``m = (1 - s) / s``: the multipliers fall out of the closed form (no second Gram
+    system).
     """
     eps = _MIN_DET[u_hat.dtype]
     adj, det = _gram_adjugate(_gram(A_S, pad))
@@ -182,7 +180,7 @@ def _is_feasible(
     ``torch.compile`` fuses into the loop around it (a reduction is a loop of its own, which
     reads the rows from memory again)."""
     # reductions over rows in float (max violation): inductor compiles a bool ``all`` over the
-    # rows into per-element mask conversions, ~10x slower than this (measured at 8 rows)
+    # rows into per-element mask conversions
     if not A.shape[1]:
         rows_ok = torch.ones_like(tol, dtype=torch.bool)
     elif unroll:
@@ -220,7 +218,7 @@ def _unit_rows(A: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
 def _live_rows(A: Tensor, b: Tensor, tol: Tensor, rows_in: Tensor | None) -> tuple[Tensor, Tensor]:
     """Which of the unit or zero rows ``A`` ``[d, k, *B]`` count (``rows_in`` and a non-zero
     normal) and whether the zero rows, the constants ``0 <= b`` ``[k, *B]``, all hold."""
-    nonzero = dot(A, A) > 0  # compiled, ``== 0`` made the whole pass ~2x slower
+    nonzero = dot(A, A) > 0  # compiled, ``== 0`` compiles to a slower pass
     live = nonzero if rows_in is None else nonzero & rows_in
     flat = ~nonzero if rows_in is None else ~nonzero & rows_in
     return live, torch.where(flat, -b, -math.inf).amax(0) <= tol  # float: see _is_feasible
@@ -422,9 +420,8 @@ def _slot_rows(
     angle^2 and cancel catastrophically in float32, 1e-2 errors at angle 1e-2), and padding
     flags ``[slot, N]`` of ``sets`` ``[slot, N]`` (``k`` = padding) from ``A`` ``[d, k, N]``,
     ``b`` ``[k, N]``. Converted once picked: torch 2.13's vector library has no float32 <->
-    float64 conversion for AVX-512 or AVX2, so inductor's code converts 16 lanes at a time
-    through a scalar loop (at 8,192 instances of 8 rows the compiled float32 search took
-    0.53 ms converting float64 rows, 0.24 ms reading float32 ones). ``unroll``: pick
+    float64 conversion for AVX-512 or AVX2, so inductor's code converts through a scalar loop
+    (docs/performance.md). ``unroll``: pick
     them by ``k`` selects, which ``torch.compile`` fuses and vectorises (a gather compiles to
     scalar indirect loads); eager, one gather (a ``[slot, d, N]`` tensor, indexed the same way)
     is fewer dispatches."""
@@ -473,8 +470,7 @@ def _closed_form(
 # The least-violation candidates are component-first like the rest (``[d, C, M]``, instances
 # innermost, so that compiled loops vectorise over the instances) and their tiny linear systems,
 # ``d`` = 2, 3 unknowns, are spelled out elementwise: batched LAPACK calls looped over the
-# matrices one by one. The compiled repair of 16 instances took 0.39-0.59 ms with LAPACK,
-# 0.21-0.25 ms elementwise in the natural ``[M, C, d]`` layout, 0.20-0.24 ms now.
+# matrices one by one.
 
 
 def _solve_square(E: Tensor, e: Tensor) -> Tensor:
@@ -654,8 +650,8 @@ def _least_violation(
     # least violation by that much may pass: two tolerances more make the relaxed set non-empty
     # with interior (the final search always finds its projection); delta is well past it.
     # And a t within the feasibility tolerance of the least counts as the least: exact optima
-    # the candidates miss by rounding (6e-12 to 2e-9 in 2-D rollouts) then pass, where the
-    # eager bisection took ~15 ms an instance
+    # the candidates miss by rounding (6e-12 to 2e-9 in 2-D rollouts) then pass instead of going
+    # to the much slower bisection
     relaxed = torch.where(lin > 0, lin, math.inf).amin(0)
     delta = torch.maximum(4 * fine / relaxed.clamp_max(1), tol / lin.amax(0).clamp_min(1))
     sets, sphere, found = _relaxed_search(
@@ -712,8 +708,7 @@ def _bisected(
 
 
 #: instances per compiled repair call (:func:`finish`), padded: one graph for any count. 8, one
-#: float64 vector: shielded rollouts at 4,096 envs repair 1-6 agents a step, and a call took
-#: 0.16 ms on 8 (or 4) instances, 0.22 ms on 16 (repairs captured from a rollout, alone)
+#: float64 vector: shielded rollouts at 4,096 envs repair 1-6 agents a step
 _REPAIR_BUCKET = 8
 
 
@@ -866,8 +861,8 @@ def batch_pass(
     in its dtype, one graph under ``solve_safety_qp(compile=True)``: :class:`QPSolution`'s fields
     flattened to ``[N, d]`` and ``[N]`` (the action differentiable, in the batch's dtype;
     relaxation 0) and which instances need the repair (an empty set, or a float32 active set
-    that fails the certificate, :func:`finish`). Flags are int32: inductor stores bool tensors
-    element by element (an [8, 8192] bool output took 0.9 ms, an int32 one 0.02 ms)."""
+    that fails the certificate, :func:`finish`). Flags are int32 (bool tensors compile badly,
+    :mod:`safe_marl.components`)."""
     dtype = u_c.dtype
     with torch.no_grad():
         x = [t.detach() for t in (u_c, A_c, b_c, r_c)]
@@ -1053,8 +1048,7 @@ def finish(
     instances (:func:`prepare_instances`) of ``k_lin`` linear rows (the box's follow), with the
     instances it flagged solved again (``relax_weight`` as in :func:`solve_components`,
     :func:`_repaired`): a few, a count new at every call, so eager, or ``compile``d for buckets
-    of :data:`_REPAIR_BUCKET` (padded; eager, these ~300 small operations took ~2.9 ms for one
-    instance).
+    of :data:`_REPAIR_BUCKET` (padded; eager, these are ~300 small operations).
 
     Every returned action is finite and within the bound (``||u|| <= a_max``, or the box): an
     answer the search put outside it is scaled back (radially) and flagged infeasible if that

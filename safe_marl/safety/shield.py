@@ -169,9 +169,9 @@ def _agent_outputs(
     """:meth:`CBFSafetyFilter.forward`'s outputs, each ``[*B, n, ...]``, from the solution's
     agent-major fields (instance ``i * envs + e``: ``action`` ``[N, d]``, flags ``[N]``), the
     bounded nominal actions ``[d, N]`` and ``out_of_domain`` ``[n, envs]``: one graph under
-    ``compile`` (at 4,096 envs these ~30 small operations take 0.11 ms eager, 0.07 ms compiled)."""
+    ``compile``."""
     n = out_of_domain.shape[0]
-    # component-first norms: over a trailing dimension of 2 one takes ~0.2 ms at 8,192
+    # component-first norms: a norm over a trailing dimension of 2 is scalar code
     correction = norm(action.T - nominal)
     intervened = correction > 1e-6 * (1 + norm(nominal))
 
@@ -369,7 +369,7 @@ class CBFShield(Transform):
         self.safety_filter = safety_filter
         # the filter is called directly, not through make_safety_module's TensorDictModule: that
         # writes each output through ``TensorDict.from_any``, which looks pandas up on the
-        # filesystem every time (~35 us an output, 0.2 ms a step)
+        # filesystem every time
         self.filter_in_keys, self.filter_out_keys = filter_keys(action_key, **state_keys)
 
     @property
