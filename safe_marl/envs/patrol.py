@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
@@ -244,16 +246,7 @@ class PatrolEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
         scripted = self._scripted_acceleration() if cfg.noncooperative_agents else None
-        (
-            self.position,
-            self.velocity,
-            acceleration,
-            gaps,
-            distance,
-            checked_in,
-            task_reward,
-            reward,
-        ) = self._transition(
+        step = self._transition(
             cfg,
             self.position,
             self.velocity,
@@ -265,11 +258,12 @@ class PatrolEnv(EnvBase):
             self.obstacle_radius,
             self.is_checkin_agent,
         )
+        self.position, self.velocity = step.position, step.velocity
         self.step_count += 1
-        self._advance_targets(distance, checked_in)
+        self._advance_targets(step.distance, step.checked_in)
 
-        out = self._observe(acceleration, gaps, task_reward)
-        out.set((GROUP, "reward"), reward.unsqueeze(-1))
+        out = self._observe(step.acceleration, step.gaps, step.task_reward)
+        out.set((GROUP, "reward"), step.reward.unsqueeze(-1))
         truncated = (self.step_count >= cfg.max_steps).unsqueeze(-1)
         terminated = torch.zeros_like(truncated)
         out.update({"done": truncated, "terminated": terminated, "truncated": truncated})
@@ -384,6 +378,19 @@ def arena_gaps(
     )
 
 
+class Transition(NamedTuple):
+    """What :func:`transition` returns (a NamedTuple: ``torch.compile`` returns it as is)."""
+
+    position: torch.Tensor  #: ``[*B, n, d]``, batch-innermost
+    velocity: torch.Tensor
+    acceleration: torch.Tensor  #: the applied one
+    gaps: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  #: to agents, obstacles, walls
+    distance: torch.Tensor  #: ``[*B, n]`` to each agent's target
+    checked_in: torch.Tensor  #: ``[*B, n]`` bool
+    task_reward: torch.Tensor  #: eqs. 19-20
+    reward: torch.Tensor  #: with the progress shaping
+
+
 def transition(
     cfg: PatrolConfig,
     position: torch.Tensor,
@@ -395,12 +402,10 @@ def transition(
     obstacle_position: torch.Tensor,
     obstacle_radius: torch.Tensor,
     is_checkin_agent: torch.Tensor,
-) -> tuple:
+) -> Transition:
     """One step of the arena (eqs. 12-13) and its reward (eqs. 19-20, plus the progress
     shaping). The actions are scaled onto the ball, the non-cooperative agents' replaced by their
-    ``scripted`` accelerations. Returns the new position and velocity, the applied acceleration,
-    the gaps, each agent's distance to its target, its check-in, the task reward and the
-    training reward."""
+    ``scripted`` accelerations."""
     acceleration = clip_to_norm(action, cfg.a_max)
     if scripted is not None:
         acceleration = torch.where(is_noncooperative.unsqueeze(-1), scripted, acceleration)
@@ -427,7 +432,7 @@ def transition(
     reward = task_reward + patrol_task.progress_reward(
         distance_before, distance, cfg.reward_progress
     )
-    return p, v, acceleration, gaps, distance, checked_in, task_reward, reward
+    return Transition(p, v, acceleration, gaps, distance, checked_in, task_reward, reward)
 
 
 def _distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

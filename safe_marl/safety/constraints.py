@@ -15,7 +15,9 @@ trailing elements.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -135,6 +137,39 @@ def sampled_data_margin(barrier: str, a_max: float, dt: float) -> float:
     return 0.0 if barrier == "discrete" else 2 * a_max * dt**2
 
 
+class SafetyState(NamedTuple):
+    """What the rows are built from (agents ``[*B, n, d]``, obstacles ``[*B, m, d]`` and
+    ``[*B, m]``; or component-first, :meth:`components`). Optional entries are ``None``; a
+    NamedTuple, so that compiled graphs take and return it as is."""
+
+    position: Tensor
+    velocity: Tensor
+    obstacle_position: Tensor | None = None
+    obstacle_radius: Tensor | None = None
+    #: observed accelerations, for ``cooperation="observed"``
+    neighbour_acceleration: Tensor | None = None
+    #: ``[*B, n]`` bool, agents that do not run the shield
+    noncooperative: Tensor | None = None
+    #: the agents' states as the others perceive them (e.g. delayed)
+    neighbour_position: Tensor | None = None
+    neighbour_velocity: Tensor | None = None
+
+    def map(self, fn: Callable[[Tensor], Tensor]) -> SafetyState:
+        """``fn`` applied to every entry that is given."""
+        return SafetyState(*(None if x is None else fn(x) for x in self))
+
+    def components(self) -> SafetyState:
+        """Component-first views (:func:`~safe_marl.components.to_components`): vectors
+        ``[d, k, *B]``, radii and flags ``[k, *B]``."""
+        flat = ("obstacle_radius", "noncooperative")
+        return SafetyState(
+            *(
+                None if x is None else to_components(x, 1 if name in flat else 2)
+                for name, x in zip(self._fields, self, strict=True)
+            )
+        )
+
+
 def collision_rows(
     position: Tensor,
     velocity: Tensor,
@@ -173,22 +208,18 @@ def collision_rows(
         from it (``row . a <= -a_max`` along the separating direction).
     """
 
-    def vectors(x: Tensor | None) -> Tensor | None:
-        return None if x is None else to_components(x, 2)
-
+    state = SafetyState(
+        position,
+        velocity,
+        obstacle_position,
+        obstacle_radius,
+        neighbour_acceleration,
+        noncooperative,
+        neighbour_position,
+        neighbour_velocity,
+    )
     A, b, weight, out_of_domain = component_rows(
-        vectors(position),
-        vectors(velocity),
-        agent_radius,
-        a_max,
-        config,
-        vectors(obstacle_position),
-        None if obstacle_radius is None else to_components(obstacle_radius, 1),
-        arena_half_size,
-        vectors(neighbour_acceleration),
-        None if noncooperative is None else to_components(noncooperative, 1),
-        vectors(neighbour_position),
-        vectors(neighbour_velocity),
+        state.components(), agent_radius, a_max, config, arena_half_size
     )
     return (
         from_components(A, 3),
@@ -238,22 +269,25 @@ def _as_qp_rows(
 
 
 def component_rows(
-    position: Tensor,
-    velocity: Tensor,
+    state: SafetyState,
     agent_radius: float,
     a_max: float,
     config: BarrierConfig,
-    obstacle_position: Tensor | None = None,
-    obstacle_radius: Tensor | None = None,
     arena_half_size: float | None = None,
-    neighbour_acceleration: Tensor | None = None,
-    noncooperative: Tensor | None = None,
-    neighbour_position: Tensor | None = None,
-    neighbour_velocity: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """:func:`collision_rows` component-first: agent vectors ``[d, n, *B]``, obstacles
-    ``[d, m, *B]`` and radii ``[m, *B]``, flags ``[n, *B]``; returns ``A`` ``[d, K, n, *B]``,
-    ``b`` and ``weight`` ``[K, n, *B]`` and ``out_of_domain`` ``[n, *B]``."""
+    """:func:`collision_rows` on a component-first :class:`SafetyState`
+    (:meth:`SafetyState.components`); returns ``A`` ``[d, K, n, *B]``, ``b`` and ``weight``
+    ``[K, n, *B]`` and ``out_of_domain`` ``[n, *B]``."""
+    (
+        position,
+        velocity,
+        obstacle_position,
+        obstacle_radius,
+        neighbour_acceleration,
+        noncooperative,
+        neighbour_position,
+        neighbour_velocity,
+    ) = state
     d, n, *batch = position.shape
     cfg = config
     full = torch.tensor(a_max, dtype=position.dtype, device=position.device)

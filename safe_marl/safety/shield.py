@@ -20,7 +20,7 @@ from torchrl.envs import CatFrames, Compose, Transform, UnsqueezeTransform
 
 from safe_marl.compiling import compiled
 from safe_marl.components import clip_to_norm, dot, norm, to_components
-from safe_marl.safety.constraints import BarrierConfig, component_rows
+from safe_marl.safety.constraints import BarrierConfig, SafetyState, component_rows
 from safe_marl.safety.qp import (
     batch_pass,
     degenerate_instances,
@@ -118,28 +118,35 @@ class CBFSafetyFilter(nn.Module):
         dtype = action.dtype
         *batch, n, d = position.shape
         envs = math.prod(batch)
-        # the batch flattened to [envs, ...]; the oldest frame of a perceived-state history
-        flat = [
-            None if x is None else x.reshape(envs, *x.shape[len(batch) :])
-            for x in (
-                action,
-                position,
-                velocity,
-                obstacle_position,
-                obstacle_radius,
-                neighbour_acceleration,
-                noncooperative,
-                neighbour_position,
-                neighbour_velocity,
-            )
-        ]
-        flat[7:] = [None if x is None else (x[..., 0, :] if x.dim() > 3 else x) for x in flat[7:]]
+        state = SafetyState(
+            position,
+            velocity,
+            obstacle_position,
+            obstacle_radius,
+            neighbour_acceleration,
+            None if noncooperative is None else noncooperative.squeeze(-1),
+            neighbour_position,
+            neighbour_velocity,
+        ).map(lambda x: x.reshape(envs, *x.shape[len(batch) :]))  # the batch as [envs, ...]
+        # the oldest frame of a perceived-state history
+        state = state._replace(
+            **{
+                name: x[..., 0, :]
+                for name, x in (
+                    ("neighbour_position", state.neighbour_position),
+                    ("neighbour_velocity", state.neighbour_velocity),
+                )
+                if x is not None and x.dim() > 3
+            }
+        )
         instances, solve, outputs = (
             (compiled(_prepared_instances), compiled(batch_pass), compiled(_agent_outputs))
             if self.compile
             else (_prepared_instances, batch_pass, _agent_outputs)
         )
-        prepared, weight, out_of_domain, degenerate = instances(*flat, self, dtype)
+        prepared, weight, out_of_domain, degenerate = instances(
+            action.reshape(envs, n, d), state, self, dtype
+        )
         unroll = self.compile and unrolls(weight.shape[0], d, self.bound)
         fields = solve(*prepared, unroll)
         # repairs what the pass flagged
@@ -189,34 +196,12 @@ def _agent_outputs(
 
 
 def _prepared_instances(
-    action: Tensor,
-    position: Tensor,
-    velocity: Tensor,
-    obstacle_position: Tensor | None,
-    obstacle_radius: Tensor | None,
-    neighbour_acceleration: Tensor | None,
-    noncooperative: Tensor | None,
-    neighbour_position: Tensor | None,
-    neighbour_velocity: Tensor | None,
-    shield: CBFSafetyFilter,
-    dtype: torch.dtype,
+    action: Tensor, state: SafetyState, shield: CBFSafetyFilter, dtype: torch.dtype
 ) -> tuple[tuple[Tensor, ...], Tensor, Tensor, Tensor]:
     """:func:`_qp_instances` as the solver's search reads them
     (:func:`~safe_marl.safety.qp.prepare_instances`), their relaxation weights,
     ``out_of_domain`` and the degenerate instances: one graph under ``compile``."""
-    u, A, b, weight, out_of_domain = _qp_instances(
-        action,
-        position,
-        velocity,
-        obstacle_position,
-        obstacle_radius,
-        neighbour_acceleration,
-        noncooperative,
-        neighbour_position,
-        neighbour_velocity,
-        shield,
-        dtype,
-    )
+    u, A, b, weight, out_of_domain = _qp_instances(action, state, shield, dtype)
     radius = u.new_full(u.shape[1:], shield.a_max)
     return (
         prepare_instances(u, A, b, None, radius, shield.bound),
@@ -227,43 +212,24 @@ def _prepared_instances(
 
 
 def _qp_instances(
-    action: Tensor,
-    position: Tensor,
-    velocity: Tensor,
-    obstacle_position: Tensor | None,
-    obstacle_radius: Tensor | None,
-    neighbour_acceleration: Tensor | None,
-    noncooperative: Tensor | None,
-    neighbour_position: Tensor | None,
-    neighbour_velocity: Tensor | None,
-    shield: CBFSafetyFilter,
-    dtype: torch.dtype,
+    action: Tensor, state: SafetyState, shield: CBFSafetyFilter, dtype: torch.dtype
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The QP instances of ``envs`` flattened envs (agent vectors ``[envs, n, d]``, see
+    """The QP instances of ``envs`` flattened envs (``action`` ``[envs, n, d]``, the
+    :class:`~safe_marl.safety.constraints.SafetyState` likewise, see
     :meth:`CBFSafetyFilter.forward`) component-first, agent-major (instance ``i * envs + e`` is
     agent ``i`` of env ``e``): nominal actions ``[d, N]``, rows on the action ``[d, K, N]``,
     right sides and relaxation weights ``[K, N]``, and ``out_of_domain`` ``[n, envs]``. One graph
     under ``compile``: inputs are read once, transposed, and every row is computed in place."""
-
-    def vectors(x: Tensor | None, trailing: int = 2) -> Tensor | None:
-        return None if x is None else to_components(x.to(dtype), trailing)
-
+    state = state.map(lambda x: x.to(dtype) if x.is_floating_point() else x).components()
     A, b, weight, out_of_domain = component_rows(
-        vectors(position),
-        vectors(velocity),
+        state,
         shield.agent_radius,
         shield.action_scale * shield.a_max,
         shield.barrier,
-        vectors(obstacle_position),
-        vectors(obstacle_radius, 1),
         shield.arena_half_size,
-        vectors(neighbour_acceleration),
-        None if noncooperative is None else to_components(noncooperative.squeeze(-1), 1),
-        vectors(neighbour_position),
-        vectors(neighbour_velocity),
     )
     if shield.drag:
-        b = b + shield.drag * dot(A, to_components(velocity.to(dtype), 2).unsqueeze(1))
+        b = b + shield.drag * dot(A, state.velocity.unsqueeze(1))
     # the bound first, as the env applies it: "intervened" then means a barrier acted
     nominal = action.to(dtype)
     nominal = (
