@@ -18,10 +18,11 @@ of the feasibility boundary the two may disagree. A disagreement is accepted onl
 solves it needs a relaxation ``t <= band``; an instance we solve while the reference calls it
 infeasible needs our action to violate the (float64, normalised) instance by at most the band.
 
-Accuracy limit of qp.py found here: accepting candidates feasible within the tolerance bounds the
-error near two rows at an angle ``a`` only by ``tol / a`` (``~5e-6`` at ``a = 1e-3``): the seeded
-"near_parallel" sweep measures 5.7e-7. (A float32 instance is searched in float32 and its active
-rows are solved in float64: near-parallel rows cancel catastrophically in float32.)
+Accuracy limit of the solver found here: accepting candidates feasible within the tolerance
+bounds the error near two rows at an angle ``a`` only by ``tol / a`` (``~5e-6`` at
+``a = 1e-3``): the seeded "near_parallel" sweep measures 5.7e-7. (A float32 instance is searched
+in float32 and its active rows are solved in float64: near-parallel rows cancel catastrophically
+in float32.)
 """
 
 from __future__ import annotations
@@ -39,7 +40,14 @@ from hypothesis.extra import numpy as hnp
 from scipy.optimize import nnls
 
 from safe_marl.safety import qp
-from safe_marl.safety.qp import _search, prepare_instances, solve_safety_qp
+from safe_marl.safety.qp import (
+    closed_form,
+    least_violation,
+    prepare_instances,
+    solve_safety_qp,
+    tolerances,
+)
+from safe_marl.safety.qp.search import _search
 from safe_marl.safety.reference import solve_reference
 
 F64, F32 = torch.float64, torch.float32
@@ -682,7 +690,7 @@ def test_degenerate_least_violation_is_bisected() -> None:
     A = torch.tensor([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], dtype=F64)
     b = torch.tensor([-1.0, -1.5], dtype=F64)
     radius, lin = torch.full((1,), 2.0, dtype=F64), torch.ones(2, 1, dtype=F64)
-    bound = qp._violation_bound(
+    bound = least_violation._violation_bound(
         A.T.unsqueeze(-1),
         b.unsqueeze(-1),
         radius,
@@ -744,10 +752,12 @@ def test_least_violation_within_tolerance_is_certified() -> None:
     ).unsqueeze(-1)
     radius = torch.ones(1, dtype=F64)
     lin = torch.tensor([1.0] + [0.10000000149011612] * 7, dtype=F64).unsqueeze(-1)
-    _, _, empty, t, missed, fine = qp._least_violation(u, A, b, radius, lin, 1 << 20, True)
+    _, _, empty, t, missed, fine = least_violation._least_violation(
+        u, A, b, radius, lin, 1 << 20, True
+    )
     assert empty.item() and not missed.item()
-    bisected = qp._bisect_violation(A, b, radius, lin, fine, t + 1e-6)
-    assert abs(float(t - bisected)) <= float(qp._tolerance(u, radius, qp._TOL[F64]))
+    bisected = least_violation._bisect_violation(A, b, radius, lin, fine, t + 1e-6)
+    assert abs(float(t - bisected)) <= float(tolerances._tolerance(u, radius, tolerances._TOL[F64]))
 
 
 @pytest.mark.parametrize(
@@ -763,16 +773,24 @@ def test_least_violation_candidates_match_bisection(d: int, bound: str, k: int) 
     weight = torch.where(torch.rand(k, M, generator=gen) < 0.5, 1.0, 0.1).to(F64)
     u, A, b, radius = qp.prepare_instances(u, A, b, None, torch.ones(M, dtype=F64), bound)
     lin = torch.cat([weight, weight.new_zeros(A.shape[1] - k, M)])
-    _, _, empty, t, missed, fine = qp._least_violation(
+    _, _, empty, t, missed, fine = least_violation._least_violation(
         u, A, b, radius, lin, 1 << 20, bound == "norm"
     )
     e = empty.nonzero().squeeze(-1)
     assert len(e) > M / 2 and not missed.any()
     start = ((-b[:, e]).clamp_min(0) / torch.where(lin[:, e] > 0, lin[:, e], 1)).amax(0) + 1e-9
-    bisected = qp._bisect_violation(A[..., e], b[:, e], radius[e], lin[:, e], fine[e], start)
+    bisected = least_violation._bisect_violation(
+        A[..., e], b[:, e], radius[e], lin[:, e], fine[e], start
+    )
     torch.testing.assert_close(t[e] - 2 * fine[e], bisected, rtol=0, atol=1e-9)
-    bound_t = qp._violation_bound(
-        A, b, radius, lin, qp._tolerance(u, radius, qp._TOL[F64]), 1 << 20, bound == "norm"
+    bound_t = least_violation._violation_bound(
+        A,
+        b,
+        radius,
+        lin,
+        tolerances._tolerance(u, radius, tolerances._TOL[F64]),
+        1 << 20,
+        bound == "norm",
     )
     torch.testing.assert_close(bound_t[e] + 2 * fine[e], t[e], rtol=0, atol=0)
 
@@ -894,7 +912,7 @@ def test_certificate_multipliers_reject_inactive_rows_and_sphere() -> None:
     def certified(
         u_hat: torch.Tensor, b: torch.Tensor, sets: torch.Tensor, sphere: torch.Tensor
     ) -> torch.Tensor:
-        return qp._closed_form(u_hat, a, b, radius, sets, sphere, certify=True)[1]
+        return closed_form._closed_form(u_hat, a, b, radius, sets, sphere, certify=True)[1]
 
     inside = 0.5 * direction  # |u_hat| = 0.5
     a_dot = (a[:, 0] * inside).sum(0, keepdim=True)

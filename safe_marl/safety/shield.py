@@ -21,13 +21,7 @@ from torchrl.envs import CatFrames, Compose, Transform, UnsqueezeTransform
 from safe_marl.compiling import compiled
 from safe_marl.components import clip_to_norm, dot, norm, to_components
 from safe_marl.safety.constraints import BarrierConfig, SafetyState, component_rows
-from safe_marl.safety.qp import (
-    batch_pass,
-    degenerate_instances,
-    finish,
-    prepare_instances,
-    unrolls,
-)
+from safe_marl.safety.qp import degenerate_instances, prepare_instances, solve_prepared
 
 #: diagnostics written next to the action, in the action's group, each ``[*B, n, 1]``
 DIAGNOSTICS = {
@@ -139,20 +133,15 @@ class CBFSafetyFilter(nn.Module):
                 if x is not None and x.dim() > 3
             }
         )
-        instances, solve, outputs = (
-            (compiled(_prepared_instances), compiled(batch_pass), compiled(_agent_outputs))
+        instances, outputs = (
+            (compiled(_prepared_instances), compiled(_agent_outputs))
             if self.compile
-            else (_prepared_instances, batch_pass, _agent_outputs)
+            else (_prepared_instances, _agent_outputs)
         )
         prepared, weight, out_of_domain, degenerate = instances(
             action.reshape(envs, n, d), state, self, dtype
         )
-        unroll = self.compile and unrolls(weight.shape[0], d, self.bound)
-        fields = solve(*prepared, unroll)
-        # repairs what the pass flagged
-        sol = finish(
-            fields, prepared, len(weight), weight, compile=self.compile, degenerate=degenerate
-        )
+        sol = solve_prepared(prepared, len(weight), weight, degenerate, self.compile)
         return outputs(
             sol.action,
             prepared[0],
