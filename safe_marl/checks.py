@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+from enum import StrEnum
+from typing import Any, TypeVar
+
+E = TypeVar("E", bound=StrEnum)
 
 
 def require_finite(config: Any, allow_inf: tuple[str, ...] = ()) -> None:
@@ -27,3 +30,14 @@ def require_finite(config: Any, allow_inf: tuple[str, ...] = ()) -> None:
                     f"{' or inf' if field.name in allow_inf else ''}, got "
                     f"{getattr(config, field.name)}"
                 )
+
+
+def choice(kind: type[E], value: str, name: str) -> E:
+    """``value`` as a member of the choice ``kind``, or a ``ValueError`` naming the setting
+    ``name`` and listing the choices."""
+    try:
+        return kind(value)
+    except ValueError:
+        raise ValueError(
+            f"{name} must be one of {[m.value for m in kind]}, got {value!r}"
+        ) from None

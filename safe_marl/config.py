@@ -4,13 +4,45 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from safe_marl.algorithms.maddpg import MADDPGConfig
+from safe_marl.checks import choice
 from safe_marl.envs.config import PatrolConfig
 from safe_marl.safety.constraints import BarrierConfig, sampled_data_margin
+
+
+class Bound(StrEnum):
+    """The action bound: ``||u|| <= a_max`` (the paper) or ``|u_i| <= a_max``."""
+
+    norm = "norm"
+    box = "box"
+
+
+class LearnFrom(StrEnum):
+    """What the critic learns from: the applied ``safe`` action (Algorithm 1) or the
+    ``nominal`` one."""
+
+    safe = "safe"
+    nominal = "nominal"
+
+
+class LoggerBackend(StrEnum):
+    """A ``torchrl.record.loggers.get_logger`` type."""
+
+    csv = "csv"
+    tensorboard = "tensorboard"
+    wandb = "wandb"
+
+
+class Task(StrEnum):
+    """What ``train.py`` does."""
+
+    train = "train"
+    random_rollout = "random_rollout"
 
 
 @dataclass
@@ -18,10 +50,10 @@ class ShieldConfig:
     """``enabled=false`` is the unshielded baseline."""
 
     enabled: bool = True
-    bound: str = "norm"
+    bound: Bound = Bound.norm
     barrier: BarrierConfig = field(default_factory=BarrierConfig)
     #: what the critic learns from: the applied ``safe`` action (Algorithm 1) or the ``nominal``
-    learn_from: str = "safe"
+    learn_from: LearnFrom = LearnFrom.safe
     #: the actor loss differentiates through the safety layer
     differentiable: bool = False
     #: run the QP search through torch.compile (faster on large batches; compiles for ~10-30 s)
@@ -33,10 +65,8 @@ class ShieldConfig:
     sensing_delay: int = 0
 
     def __post_init__(self) -> None:
-        if self.learn_from not in ("safe", "nominal"):
-            raise ValueError(
-                f"shield.learn_from must be 'safe' or 'nominal', got {self.learn_from!r}"
-            )
+        self.learn_from = choice(LearnFrom, self.learn_from, "shield.learn_from")
+        self.bound = choice(Bound, self.bound, "shield.bound")
         if self.learn_from == "nominal" and self.differentiable:
             raise ValueError(
                 "shield.learn_from=nominal with shield.differentiable=true would fit "
@@ -44,8 +74,6 @@ class ShieldConfig:
             )
         if self.sensing_delay < 0:
             raise ValueError(f"shield.sensing_delay must be >= 0 steps, got {self.sensing_delay}")
-        if self.bound not in ("norm", "box"):
-            raise ValueError(f"shield.bound must be 'norm' or 'box', got {self.bound!r}")
 
 
 @dataclass
@@ -78,19 +106,16 @@ class TrainConfig:
 
 @dataclass
 class LoggerConfig:
-    backend: str = "csv"  # a torchrl.record.loggers.get_logger type: csv, tensorboard, wandb
+    backend: LoggerBackend = LoggerBackend.csv
 
     def __post_init__(self) -> None:
-        if self.backend not in ("csv", "tensorboard", "wandb"):
-            raise ValueError(
-                f"logger.backend must be csv, tensorboard or wandb, got {self.backend!r}"
-            )
+        self.backend = choice(LoggerBackend, self.backend, "logger.backend")
 
 
 @dataclass
 class Config:
     #: ``train`` (MADDPG / MADDPG-CBF) or ``random_rollout`` (collision statistics)
-    task: str = "train"
+    task: Task = Task.train
     seed: int = 0
     device: str = "cpu"
     #: torch intra-op threads; 1 is fastest for these small tensors and lets sweeps run one
@@ -106,8 +131,7 @@ class Config:
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
 
     def __post_init__(self) -> None:
-        if self.task not in ("train", "random_rollout"):
-            raise ValueError(f"task must be 'train' or 'random_rollout', got {self.task!r}")
+        self.task = choice(Task, self.task, "task")
 
 
 def register_configs() -> None:

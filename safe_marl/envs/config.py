@@ -4,8 +4,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from enum import StrEnum
 
-from safe_marl.checks import require_finite
+from safe_marl.checks import choice, require_finite
+
+
+class NoncooperativePolicy(StrEnum):
+    """What the scripted agents do: chase the nearest cooperative agent, or accelerate at
+    random."""
+
+    pursuer = "pursuer"
+    random = "random"
 
 
 @dataclass
@@ -65,7 +74,7 @@ class PatrolConfig:
     #: agents that ignore their actions and follow a scripted policy (beyond the paper):
     #: ``pursuer`` chases the nearest cooperative agent, ``random`` accelerates at random
     noncooperative_agents: list[int] = field(default_factory=list)
-    noncooperative_policy: str = "pursuer"
+    noncooperative_policy: NoncooperativePolicy = NoncooperativePolicy.pursuer
     #: acceleration bound of the non-cooperative agents
     noncooperative_a_max: float = 0.25
     #: run the step's arithmetic through ``torch.compile`` (faster from ~1,000 envs; one
@@ -144,11 +153,9 @@ class PatrolConfig:
             raise ValueError(
                 "PatrolConfig.noncooperative_agents must leave at least one cooperative agent"
             )
-        if self.noncooperative_policy not in ("pursuer", "random"):
-            raise ValueError(
-                "PatrolConfig.noncooperative_policy must be 'pursuer' or 'random', "
-                f"got {self.noncooperative_policy!r}"
-            )
+        self.noncooperative_policy = choice(
+            NoncooperativePolicy, self.noncooperative_policy, "PatrolConfig.noncooperative_policy"
+        )
         if not 0 < self.noncooperative_a_max < math.inf:
             raise ValueError(
                 f"PatrolConfig.noncooperative_a_max must be a finite number > 0, "

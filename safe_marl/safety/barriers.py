@@ -30,9 +30,6 @@ from safe_marl.components import dot, norm
 DOMAIN_EPS = 1e-6
 
 
-BARRIERS = ("discrete", "inverse", "linear")
-
-
 def _step(dt: float | None) -> float:
     if dt is None or not 0 < dt < float("inf"):
         raise ValueError(f"barrier='discrete' needs the env's step dt > 0, got {dt}")

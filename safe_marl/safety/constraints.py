@@ -17,20 +17,35 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import StrEnum
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
-from safe_marl.checks import require_finite
+from safe_marl.checks import choice, require_finite
 from safe_marl.components import dot, from_components, norm, off_diagonal, to_components
 from safe_marl.safety.barriers import (
-    BARRIERS,
     discrete_shared_barrier,
     noncooperative_barrier,
     pair_barrier,
     wall_barrier,
 )
+
+
+class Barrier(StrEnum):
+    """How the rows are built (:class:`BarrierConfig`)."""
+
+    discrete = "discrete"
+    inverse = "inverse"
+    linear = "linear"
+
+
+class Cooperation(StrEnum):
+    """How a cooperative pair shares its row (:class:`BarrierConfig`)."""
+
+    split = "split"
+    observed = "observed"
 
 
 @dataclass
@@ -78,12 +93,12 @@ class BarrierConfig:
 
     d_s: float = 0.075
     gamma: float = 0.3
-    barrier: str = "discrete"
+    barrier: Barrier = Barrier.discrete
     dt: float = 0.1
     decay_distance: float = 0.05
     margin: float = 0.0
     braking_fraction: float = 0.5
-    cooperation: str = "split"
+    cooperation: Cooperation = Cooperation.split
     sensing_radius: float = float("inf")
     k_nearest: int | None = None
     noncooperative_a_max: float = 0.25
@@ -99,8 +114,8 @@ class BarrierConfig:
             raise ValueError(f"braking_fraction must be in (0, 1], got {self.braking_fraction}")
         if not 0 < self.gamma < float("inf"):
             raise ValueError(f"gamma must be finite and > 0, got {self.gamma}")
-        if self.barrier not in BARRIERS:
-            raise ValueError(f"barrier must be one of {BARRIERS}, got {self.barrier!r}")
+        self.barrier = choice(Barrier, self.barrier, "barrier")
+        self.cooperation = choice(Cooperation, self.cooperation, "cooperation")
         if self.barrier == "discrete" and self.gamma > 1:
             raise ValueError(
                 f"gamma is the decay in (0, 1] for barrier='discrete', got {self.gamma}"
@@ -109,8 +124,6 @@ class BarrierConfig:
             raise ValueError(f"decay_distance must be > 0, got {self.decay_distance}")
         if not 0 < self.dt < float("inf"):
             raise ValueError(f"dt must be finite and > 0, got {self.dt}")
-        if self.cooperation not in ("split", "observed"):
-            raise ValueError(f"cooperation must be 'split' or 'observed', got {self.cooperation!r}")
         if not self.sensing_radius > 0:
             raise ValueError(f"sensing_radius must be > 0, got {self.sensing_radius}")
         if not 0 < self.fallback_weight <= 1:
