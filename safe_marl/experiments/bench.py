@@ -34,17 +34,16 @@ from pathlib import Path
 import numpy as np
 import torch
 from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf
 
 from safe_marl.builders import make_env
-from safe_marl.config import Config, ShieldConfig, register_configs
+from safe_marl.config import Config, ShieldConfig, register_configs, to_config
 from safe_marl.envs import PatrolConfig
 from safe_marl.safety import CBFSafetyFilter
 from safe_marl.safety.constraints import BarrierConfig
 from safe_marl.safety.qp import solve_safety_qp
 from safe_marl.safety.reference import solve_reference
 
-CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
 
 def median_seconds(
@@ -388,7 +387,7 @@ def _config(overrides: list[str]) -> Config:
     register_configs()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
         cfg = compose("config", overrides=overrides)
-    return OmegaConf.to_object(cfg)
+    return to_config(cfg)
 
 
 #: where the profile attributes time: (path fragment, function) pairs whose cumulative time
