@@ -687,3 +687,9 @@ def test_observation_is_local_and_masked():
         ]
     )
     torch.testing.assert_close(obs, expected, atol=ATOL, rtol=0)
+
+
+def test_group_map_follows_torchrl_multi_agent_conventions():
+    env = PatrolEnv(num_envs=2, config=PatrolConfig(n_agents=3, checkin_agents=[0]))
+    assert env.group_map == {"agents": ["agent_0", "agent_1", "agent_2"]}
+    assert env.full_action_spec["agents", "action"].shape[-2] == len(env.group_map["agents"])

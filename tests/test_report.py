@@ -127,5 +127,22 @@ def test_report_writes_markdown_and_figures(multirun):
 
 
 def test_no_runs_is_a_clear_error(tmp_path):
-    with pytest.raises(ValueError, match="no episodes.csv"):
+    with pytest.raises(ValueError, match="no finished run"):
         load_runs(tmp_path)
+
+
+def test_a_sweep_over_a_setting_gives_a_row_per_value_and_a_crashed_run_is_skipped(tmp_path):
+    for i, gamma in enumerate((1, 4)):
+        make_run(tmp_path / str(i), 0, True, [40, 40, 40, 40], [0, 0, 0, 0], [0, 0, 0, 0])
+        OmegaConf.save(
+            ["+experiment=patrol_cbf", "seed=0", f"shield.barrier.gamma={gamma}"],
+            tmp_path / str(i) / ".hydra" / "overrides.yaml",
+        )
+    make_run(tmp_path / "crashed", 1, True, [40, 40, 40, 40], [0, 0, 0, 0], [0, 0, 0, 0])
+    (tmp_path / "crashed" / "final_eval.pt").unlink()
+    with pytest.warns(UserWarning, match="crashed"):
+        table = table_one(load_runs(tmp_path))
+    assert set(table) == {
+        "MADDPG-CBF (shield.barrier.gamma=1)",
+        "MADDPG-CBF (shield.barrier.gamma=4)",
+    }

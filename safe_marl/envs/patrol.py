@@ -88,6 +88,8 @@ class PatrolEnv(EnvBase):
             (compiled(transition), compiled(sense)) if cfg.compile else (transition, sense)
         )
         self._make_specs()
+        #: TorchRL's multi-agent convention (as VmasEnv and PettingZooWrapper): group -> agents
+        self.group_map = {GROUP: [f"agent_{i}" for i in range(cfg.n_agents)]}
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,21 +52,48 @@ def algorithm_label(config: dict) -> str:
     return "MADDPG-CBF (differentiable)" if shield.get("differentiable") else "MADDPG-CBF"
 
 
+#: overrides that do not make a different configuration (or are one already in the label)
+_NOT_A_SETTING = ("seed", "experiment", "resume", "hydra")
+
+
+def run_label(config: dict, overrides: list[str]) -> str:
+    """:func:`algorithm_label` and every overridden setting but the seed, e.g.
+    ``MADDPG-CBF (shield.barrier.gamma=4)``: the runs of a sweep over a setting form one row
+    per value."""
+    settings = [
+        o.lstrip("+~")
+        for o in overrides
+        if o.lstrip("+~").split("=")[0].split(".")[0] not in _NOT_A_SETTING
+    ]
+    label = algorithm_label(config)
+    return f"{label} ({', '.join(settings)})" if settings else label
+
+
 def load_runs(folder: Path) -> list[Run]:
-    """Every run below ``folder`` that has an ``episodes.csv``, sorted by label and seed."""
+    """Every finished run below ``folder`` (an ``episodes.csv`` and a ``final_eval.pt``; an
+    unfinished or crashed run is skipped with a warning naming it), sorted by label and seed."""
     runs = []
     for table in sorted(folder.rglob("episodes.csv")):
-        config = OmegaConf.to_container(
-            OmegaConf.load(table.parent / ".hydra" / "config.yaml"), resolve=False
+        if not (table.parent / "final_eval.pt").exists():
+            warnings.warn(
+                f"skipping {table.parent}: no final_eval.pt (crashed or unfinished)", stacklevel=2
+            )
+            continue
+        hydra = table.parent / ".hydra"
+        config = OmegaConf.to_container(OmegaConf.load(hydra / "config.yaml"), resolve=False)
+        overrides = (
+            list(OmegaConf.load(hydra / "overrides.yaml"))
+            if (hydra / "overrides.yaml").exists()
+            else []
         )
         with open(table, newline="") as f:
             rows = list(csv.DictReader(f))
         columns = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
         runs.append(
-            Run(algorithm_label(config), int(config["seed"]), table.parent, config, columns)
+            Run(run_label(config, overrides), int(config["seed"]), table.parent, config, columns)
         )
     if not runs:
-        raise ValueError(f"no episodes.csv below {folder}: is it a multirun folder of train.py?")
+        raise ValueError(f"no finished run below {folder}: is it a multirun folder of train.py?")
     return sorted(runs, key=lambda r: (r.label, r.seed))
 
 
@@ -195,7 +223,7 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
     ax.set_xlabel("episode"), ax.set_ylabel("total reward of all agents"), ax.legend()
     fig.savefig(out / "fig4_reward.png", dpi=80)
 
-    shielded = [r for r in runs if r.label == "MADDPG-CBF"] or runs
+    shielded = [r for r in runs if r.label.startswith("MADDPG-CBF")] or runs
     run = shielded[0]
     positions, obstacles, _ = first_eval_episode(run)
     pair = np.linalg.norm(positions[:, 0] - positions[:, 1], axis=-1)
