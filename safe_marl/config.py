@@ -104,12 +104,29 @@ class TrainConfig:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
 
 
+class LoggerMode(StrEnum):
+    """Whether a wandb run syncs to the server (``online``) or stays in the run folder."""
+
+    online = "online"
+    offline = "offline"
+
+
 @dataclass
 class LoggerConfig:
+    """The TorchRL logger of a run; ``tensorboard`` and ``wandb`` need their extras
+    (``pip install -e ".[tensorboard]"`` / ``".[wandb]"``)."""
+
     backend: LoggerBackend = LoggerBackend.csv
+    #: the wandb project
+    project: str = "safe_marl"
+    #: the experiment's name (default: the run folder's name)
+    run_name: str | None = None
+    #: wandb only
+    mode: LoggerMode = LoggerMode.offline
 
     def __post_init__(self) -> None:
         self.backend = choice(LoggerBackend, self.backend, "logger.backend")
+        self.mode = choice(LoggerMode, self.mode, "logger.mode")
 
 
 @dataclass

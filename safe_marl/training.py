@@ -7,6 +7,7 @@ import csv
 import os
 import time
 from dataclasses import asdict
+from enum import Enum
 from pathlib import Path
 
 import torch
@@ -15,7 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.record.loggers import get_logger
+from torchrl.record.loggers import Logger, get_logger
 from tqdm import tqdm
 
 from safe_marl.algorithms import make_maddpg
@@ -83,6 +84,36 @@ def evaluate(
     return {k: float(v.float().mean()) for k, v in stats.items()}, td
 
 
+def hparams(cfg: Config) -> dict[str, int | float | str | bool]:
+    """The run's whole config as flat ``section.key`` scalars, as loggers take hyperparameters."""
+
+    def flat(node: object, prefix: str) -> dict[str, int | float | str | bool]:
+        if isinstance(node, dict):
+            return {
+                k: v for key, sub in node.items() for k, v in flat(sub, f"{prefix}{key}.").items()
+            }
+        value = node.value if isinstance(node, Enum) else node
+        return {prefix[:-1]: value if isinstance(value, int | float | str | bool) else str(value)}
+
+    return flat(asdict(cfg), "")
+
+
+def make_logger(cfg: Config, run_dir: Path) -> Logger:
+    """The run's TorchRL logger (``cfg.logger``), writing below ``run_dir / "logs"``, with the
+    whole config logged as hyperparameters."""
+    logs = run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    wandb = {"project": cfg.logger.project, "offline": cfg.logger.mode == "offline"}
+    logger = get_logger(
+        cfg.logger.backend,
+        logger_name=str(logs),
+        experiment_name=cfg.logger.run_name or run_dir.name,
+        wandb_kwargs=wandb,
+    )
+    logger.log_hparams(hparams(cfg))
+    return logger
+
+
 def load_checkpoint(path: Path) -> dict:
     """The saved state at ``path``, or an error naming the file if it is not one."""
     try:
@@ -145,9 +176,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
         storage=LazyTensorStorage(cfg.algorithm.buffer_size, device=cfg.device),
         batch_size=cfg.algorithm.batch_size,
     )
-    logger = get_logger(
-        cfg.logger.backend, logger_name=str(run_dir / "logs"), experiment_name="train"
-    )
+    logger = make_logger(cfg, run_dir)
     keys = _replay_keys(cfg)
     csv_path = run_dir / EPISODES_CSV
     # a resumed run appends to its table; a fresh run starts one
@@ -237,6 +266,9 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     )
     for key, value in final.items():
         logger.log_scalar(f"final_eval/{key}", value, step=episode)
+    experiment = getattr(logger, "experiment", None)
+    if hasattr(experiment, "finish"):  # a wandb run writes its files when it finishes
+        experiment.finish()
     return {
         "episodes": episode,
         "collision_episodes": collisions,
