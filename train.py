@@ -28,6 +28,12 @@ def main(dict_cfg: DictConfig) -> dict[str, float]:
     cfg: Config = to_config(dict_cfg)  # unknown keys and every dataclass's validation
     torch.set_num_threads(cfg.threads)
     run_dir = Path(cfg.resume or HydraConfig.get().runtime.output_dir)
+    if cfg.task == "evaluate":
+        from safe_marl.evaluation import evaluate_run
+
+        result = evaluate_run(cfg, run_dir)
+        log.info("evaluation of %s: %s", run_dir, json.dumps(result))
+        return result
     if cfg.task == "train":
         from safe_marl.training import train
 

@@ -43,6 +43,8 @@ class Task(StrEnum):
 
     train = "train"
     random_rollout = "random_rollout"
+    #: the deterministic policy of the run at ``resume`` (safe_marl.evaluation)
+    evaluate = "evaluate"
 
 
 @dataclass
@@ -149,6 +151,8 @@ class Config:
 
     def __post_init__(self) -> None:
         self.task = choice(Task, self.task, "task")
+        if self.task == Task.evaluate and not self.resume:
+            raise ValueError("task=evaluate needs resume=<run folder> (the run to evaluate)")
 
 
 def register_configs() -> None:

@@ -57,9 +57,9 @@ def _replay_keys(cfg: Config) -> list[NestedKey]:
 
 def _fingerprint(cfg: Config) -> dict:
     """The settings a resumed run must share with its checkpoint (not its length or schedule)."""
-    return {k: v for k, v in asdict(cfg).items() if k not in ("train", "resume", "logger")} | {
-        "num_envs": cfg.train.num_envs
-    }
+    return {
+        k: v for k, v in asdict(cfg).items() if k not in ("task", "train", "resume", "logger")
+    } | {"num_envs": cfg.train.num_envs}
 
 
 def _truncate_table(path: Path, episodes: int) -> None:
@@ -114,6 +114,20 @@ def make_logger(cfg: Config, run_dir: Path) -> Logger:
     return logger
 
 
+def check_settings(state: dict, cfg: Config, ignore: tuple[str, ...] = ()) -> None:
+    """A checkpoint continues (or is evaluated) only with the settings it was made with (but
+    those in ``ignore``)."""
+    fingerprint = _fingerprint(cfg)
+    changed = sorted(
+        k for k in fingerprint if k not in ignore and state["config"].get(k) != fingerprint[k]
+    )
+    if changed:
+        raise ValueError(
+            f"resume={cfg.resume}: the run was made with other settings for "
+            f"{changed}; repeat its overrides (see .hydra/overrides.yaml)"
+        )
+
+
 def load_checkpoint(path: Path) -> dict:
     """The saved state at ``path``, or an error naming the file if it is not one."""
     try:
@@ -146,12 +160,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                 f"resume={cfg.resume}: the run already has {state['episodes']} "
                 f"episodes, more than train.episodes={cfg.train.episodes}"
             )
-        if state["config"] != fingerprint:
-            changed = sorted(k for k in fingerprint if state["config"].get(k) != fingerprint[k])
-            raise ValueError(
-                f"resume={cfg.resume}: the run was made with other settings for "
-                f"{changed}; repeat its overrides (see .hydra/overrides.yaml)"
-            )
+        check_settings(state, cfg)
         collisions = state["collision_episodes"]
         _truncate_table(run_dir / EPISODES_CSV, state["episodes"])
         algo.loss.load_state_dict(state["loss"])

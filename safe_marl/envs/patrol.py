@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
@@ -144,6 +145,23 @@ class PatrolEnv(EnvBase):
             k: Binary(shape=(*B, n, 1), **flag) for k in ("done", "terminated", "truncated")
         }
         self.done_spec = Composite({**done, GROUP: Composite(agent_done, shape=(*B, n))}, shape=B)
+
+    # ------------------------------------------------------------------ rendering
+    def render(self, pixels: int = 256) -> torch.Tensor:
+        """Every env's arena, agents and targets as ``[*B, pixels, pixels, 3]`` ``uint8``
+        frames (``safe_marl.envs.drawing``), for TorchRL's ``PixelRenderTransform`` and
+        ``VideoRecorder``."""
+        from safe_marl.envs.drawing import rgb_frame  # matplotlib only when rendering
+
+        state = [
+            x.reshape(-1, *x.shape[len(self.batch_size) :]).cpu()
+            for x in (self.obstacle_position, self.obstacle_radius, self.position, self.target)
+        ]
+        frames = [
+            rgb_frame(self.config, *(x[e].tolist() for x in state), pixels=pixels)
+            for e in range(len(state[0]))
+        ]
+        return torch.from_numpy(np.stack(frames)).reshape(*self.batch_size, pixels, pixels, 3)
 
     # ------------------------------------------------------------------ seeding
     def _set_seed(self, seed: int | None) -> None:

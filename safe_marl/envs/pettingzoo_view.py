@@ -12,13 +12,11 @@ import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.patches import Circle, Rectangle
 from pettingzoo import ParallelEnv
 from tensordict import TensorDict
 
 from safe_marl.envs.config import PatrolConfig
+from safe_marl.envs.drawing import rgb_frame
 from safe_marl.envs.patrol import GROUP, PatrolEnv
 
 AGENT_PREFIX = "patrolman"
@@ -29,18 +27,6 @@ INFO_KEYS = (
     "violation_obstacle",
     "violation_wall",
     "targets_reached",
-)
-_AGENT_COLOURS = (
-    "tab:blue",
-    "tab:orange",
-    "tab:green",
-    "tab:red",
-    "tab:purple",
-    "tab:brown",
-    "tab:pink",
-    "tab:olive",
-    "tab:cyan",
-    "tab:gray",
 )
 
 
@@ -200,46 +186,12 @@ class PatrolParallelEnv(ParallelEnv):
         return infos
 
     def _draw(self) -> np.ndarray:
-        cfg, env = self.config, self._env
-        h = cfg.arena_half_size
-        fig = Figure(figsize=(4, 4), dpi=100)
-        canvas = FigureCanvasAgg(fig)
-        ax = fig.add_axes((0.02, 0.02, 0.96, 0.96))
-        ax.set_xlim(-1.05 * h, 1.05 * h)
-        ax.set_ylim(-1.05 * h, 1.05 * h)
-        ax.set_aspect("equal")
-        ax.set_axis_off()
-        ax.add_patch(Rectangle((-h, -h), 2 * h, 2 * h, fill=False, edgecolor="black", lw=2))
-
-        for (x, y), r in zip(
-            env.obstacle_position[0, :, :2].tolist(), env.obstacle_radius[0].tolist(), strict=True
-        ):
-            ax.add_patch(Circle((x, y), r, facecolor="dimgray", edgecolor="black"))
-            ax.add_patch(
-                Circle((x, y), r + cfg.d_s, fill=False, edgecolor="dimgray", linestyle="--", lw=1)
-            )
-
-        side = 0.06 * h
-        for k, (x, y) in enumerate(p[:2] for p in cfg.checkin_points):
-            ax.add_patch(
-                Rectangle(
-                    (x - side / 2, y - side / 2),
-                    side,
-                    side,
-                    facecolor="gold",
-                    edgecolor="black",
-                    lw=0.8,
-                )
-            )
-            ax.text(x, y + 0.8 * side, str(k + 1), ha="center", va="bottom", fontsize=8)
-
-        positions = env.position[0, :, :2].tolist()
-        targets = env.target[0, :, :2].tolist()
-        for i, ((x, y), (tx, ty)) in enumerate(zip(positions, targets, strict=True)):
-            colour = _AGENT_COLOURS[i % len(_AGENT_COLOURS)]
-            ax.plot([x, tx], [y, ty], color=colour, linestyle=":", lw=1)
-            ax.plot([tx], [ty], marker="x", color=colour, markersize=8, mew=2)
-            ax.add_patch(Circle((x, y), cfg.agent_radius, facecolor=colour, edgecolor="black"))
-
-        canvas.draw()
-        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+        env = self._env
+        return rgb_frame(
+            self.config,
+            env.obstacle_position[0].tolist(),
+            env.obstacle_radius[0].tolist(),
+            env.position[0].tolist(),
+            env.target[0].tolist(),
+            pixels=400,
+        )

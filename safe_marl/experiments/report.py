@@ -22,8 +22,10 @@ matplotlib.use("Agg")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.patches import Circle, Rectangle  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
+
+from safe_marl.envs import PatrolConfig  # noqa: E402
+from safe_marl.envs.drawing import draw_arena  # noqa: E402
 
 COUNTED = (
     "collision",
@@ -157,19 +159,6 @@ def closest_window(distance: np.ndarray, half: int = 10) -> slice:
     return slice(max(0, t - half), min(len(distance), t + half + 1))
 
 
-def _draw_arena(ax, config: dict, obstacles: np.ndarray, radii: np.ndarray) -> None:
-    env = config["env"]
-    half, d_s, r = env["arena_half_size"], env["d_s"], env["agent_radius"]
-    ax.add_patch(Rectangle((-half, -half), 2 * half, 2 * half, fill=False, lw=2))
-    for (x, y), rad in zip(obstacles, radii, strict=True):
-        ax.add_patch(Circle((x, y), rad, color="0.4"))
-        ax.add_patch(Circle((x, y), rad + d_s + r, fill=False, ls="--", color="0.4"))
-    for i, (x, y) in enumerate(env["checkin_points"]):
-        ax.add_patch(Rectangle((x - 0.03, y - 0.03), 0.06, 0.06, color="k"))
-        ax.annotate(str(i + 1), (x + 0.04, y + 0.04))
-    ax.set_aspect("equal")
-
-
 def first_eval_episode(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Agent positions ``[T + 1, n, d]`` (initial state first), obstacle centres and radii of
     the run's first final-evaluation episode."""
@@ -188,7 +177,7 @@ def trajectory_figure(run: Run, path: Path, window: slice | None = None, title: 
     p = positions[window] if window is not None else positions
     fig = Figure(figsize=(5, 5))
     ax = fig.subplots()
-    _draw_arena(ax, run.config, obstacles, radii)
+    draw_arena(ax, PatrolConfig(**run.config["env"]), obstacles, radii)
     for i in range(p.shape[1]):
         name = f"Patrolman {'I' * (i + 1)}" if p.shape[1] == 2 else f"agent {i}"
         ax.plot(p[:, i, 0], p[:, i, 1], "-o", ms=2, label=name)
