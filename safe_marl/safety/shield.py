@@ -20,7 +20,12 @@ from torchrl.envs import CatFrames, Compose, Transform, UnsqueezeTransform
 
 from safe_marl.compiling import compiled
 from safe_marl.components import clip_to_norm, dot, norm, to_components
-from safe_marl.safety.constraints import BarrierConfig, SafetyState, component_rows
+from safe_marl.safety.constraints import (
+    BarrierConfig,
+    SafetyState,
+    component_rows,
+    sampled_data_margin,
+)
 from safe_marl.safety.qp import degenerate_instances, prepare_instances, solve_prepared
 
 #: diagnostics written next to the action, in the action's group, each ``[*B, n, 1]``
@@ -76,6 +81,29 @@ class CBFSafetyFilter(nn.Module):
         self.arena_half_size = arena_half_size
         self.action_scale, self.drag, self.bound = action_scale, drag, bound
         self.compile = compile
+
+    @classmethod
+    def for_env(
+        cls,
+        dt: float,
+        a_max: float,
+        agent_radius: float,
+        d_s: float,
+        arena_half_size: float | None = None,
+        bound: str = "norm",
+        **barrier: object,
+    ) -> CBFSafetyFilter:
+        """The filter for an env of double-integrator agents stepped every ``dt`` with actions
+        bounded by ``a_max`` (``bound``): what depends on them is derived, the barrier's ``dt``
+        and, for the continuous-time barriers, the sampled-data margin (with a box bound, of the
+        corner acceleration ``sqrt(d) a_max``; ``d = 2`` assumed). ``barrier`` holds any other
+        :class:`BarrierConfig` setting."""
+        kind = str(barrier.get("barrier", BarrierConfig.barrier))
+        corner = a_max * (2**0.5 if bound == "box" else 1.0)
+        config = BarrierConfig(
+            d_s=d_s, dt=dt, margin=sampled_data_margin(kind, corner, dt), **barrier
+        )
+        return cls(agent_radius, a_max, config, arena_half_size, bound=bound)
 
     def forward(
         self,
