@@ -265,6 +265,7 @@ def vmas_filter_params(
 def make_shielded_vmas_env(
     num_envs: int,
     n_agents: int = 4,
+    scenario: str = "navigation",
     shield: bool = True,
     seed: int = 0,
     device: str | torch.device = "cpu",
@@ -274,8 +275,10 @@ def make_shielded_vmas_env(
     margin: float | None = None,
     **scenario_kwargs: Any,
 ) -> TransformedEnv:
-    """``VmasEnv("navigation")`` with :class:`VmasSafetyState` and, if ``shield``, a
-    :class:`CBFShield` built from :func:`vmas_filter_params`.
+    """``VmasEnv(scenario)`` with :class:`VmasSafetyState` and, if ``shield``, a
+    :class:`CBFShield` built from :func:`vmas_filter_params` (any scenario of holonomic point
+    agents; :func:`vmas_agent_constants` refuses the others). The shield sees the agents only:
+    VMAS landmarks and walls are not modelled.
 
     Navigation has no walls (``enforce_bounds=False``) and no obstacles, so the shield gets
     neither. ``clamp_actions=True`` makes VMAS clip actions to the box instead of asserting on
@@ -290,13 +293,14 @@ def make_shielded_vmas_env(
         barrier_kwargs: further :class:`BarrierConfig` fields (``gamma``, ``barrier``, ...).
         model_drag: see :func:`vmas_filter_params`.
         margin: override the derived sampled-data margin (``None``: keep it).
-        scenario_kwargs: navigation scenario / ``VmasEnv`` keywords (``agent_radius``, ...).
+        scenario: the VMAS scenario's name (``navigation``, ``simple_spread``, ``passage``, ...).
+        scenario_kwargs: the scenario's / ``VmasEnv``'s keywords (``agent_radius``, ...).
     """
     from torchrl.envs.libs.vmas import VmasEnv
 
     scenario_kwargs.setdefault("clamp_actions", True)
     base = VmasEnv(
-        "navigation",
+        scenario,
         num_envs=num_envs,
         n_agents=n_agents,
         continuous_actions=True,

@@ -107,3 +107,25 @@ def test_shield_prevents_agent_collisions() -> None:
     assert counts[True] < counts[False]
     assert counts[True] == 0
     assert distances[True] > 2 * params.agent_radius
+
+
+@pytest.mark.parametrize("scenario", ["simple_spread", "passage"])
+def test_other_vmas_scenarios_collide_less_shielded(scenario: str) -> None:
+    counts = {}
+    for shield in (False, True):
+        env = make_shielded_vmas_env(16, n_agents=4, scenario=scenario, shield=shield, seed=0)
+        params = env.vmas_filter_params
+        with torch.no_grad():
+            rollout = env.rollout(60, pursuit_policy(params.a_max), break_when_any_done=False)
+        position = rollout["next", GROUP, "position"]
+        counts[shield] = int(colliding_pairs(position, params.agent_radius).sum())
+    print(
+        f"{scenario}: agent-agent collision pair-steps unshielded {counts[False]}, "
+        f"shielded {counts[True]} (16 envs x 60 steps, pursuit)"
+    )
+    assert counts[False] > 100 and counts[True] < counts[False] / 100
+
+
+def test_vmas_agents_with_clamped_force_are_refused_with_the_reason() -> None:
+    with pytest.raises(ValueError, match="clamps force or velocity"):
+        make_shielded_vmas_env(2, n_agents=2, scenario="give_way")
