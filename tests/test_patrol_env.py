@@ -693,3 +693,11 @@ def test_group_map_follows_torchrl_multi_agent_conventions():
     env = PatrolEnv(num_envs=2, config=PatrolConfig(n_agents=3, checkin_agents=[0]))
     assert env.group_map == {"agents": ["agent_0", "agent_1", "agent_2"]}
     assert env.full_action_spec["agents", "action"].shape[-2] == len(env.group_map["agents"])
+
+
+def test_moving_the_env_to_another_device_is_refused_not_half_done():
+    env = PatrolEnv(num_envs=2)
+    assert env.to("cpu") is env
+    with pytest.raises(ValueError, match="create it with device='meta'"):
+        env.to("meta")
+    assert env.rollout(2)["next", "agents", "position"].device.type == "cpu"

@@ -219,3 +219,11 @@ def test_torchrl_pettingzoo_wrapper(kwargs: dict, group: str) -> None:
     # the observations move with the dynamics
     assert not torch.allclose(rollout[group, "observation"][0], rollout[group, "observation"][-1])
     check_env_specs(env)
+
+
+def test_through_pettingzoo_wrapper_the_group_is_named_as_patrol_envs():
+    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+
+    view = PatrolParallelEnv()
+    td = PettingZooWrapper(view, group_map={"agents": view.possible_agents}).reset()
+    assert td["agents", "observation"].shape[0] == len(view.possible_agents)

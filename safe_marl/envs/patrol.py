@@ -146,6 +146,16 @@ class PatrolEnv(EnvBase):
         }
         self.done_spec = Composite({**done, GROUP: Composite(agent_done, shape=(*B, n))}, shape=B)
 
+    def to(self, device: torch.device | str) -> PatrolEnv:
+        """Refused for another device: the env's state and its random generator live on the
+        device it was made on; make ``PatrolEnv(..., device=...)`` there instead."""
+        if torch.device(device) != torch.device(self.device):
+            raise ValueError(
+                f"PatrolEnv keeps its state on {self.device}: create it with device={device!r} "
+                "instead of moving it"
+            )
+        return self
+
     # ------------------------------------------------------------------ rendering
     def render(self, pixels: int = 256) -> torch.Tensor:
         """Every env's arena, agents and targets as ``[*B, pixels, pixels, 3]`` ``uint8``
