@@ -42,3 +42,17 @@ def test_render_gives_every_env_a_frame_for_torchrl_recorders():
     assert frames[0].float().std() > 0  # not a blank image
     td = TransformedEnv(env, PixelRenderTransform(pixels=64)).rollout(2)
     assert td["pixels"].shape == (3, 2, 64, 64, 3)
+
+
+def test_video_recorder_records_the_rendered_frames(tmp_path):
+    from torchrl.envs import Compose
+    from torchrl.record import VideoRecorder
+    from torchrl.record.loggers.csv import CSVLogger
+
+    logger = CSVLogger(exp_name="video", log_dir=str(tmp_path), video_format="pt")
+    recorder = VideoRecorder(logger, tag="patrol", in_keys=["pixels"])
+    env = TransformedEnv(PatrolEnv(num_envs=1), Compose(PixelRenderTransform(pixels=32), recorder))
+    env.rollout(4)
+    recorder.dump()
+    video = torch.load(next(tmp_path.rglob("patrol_*.pt")))
+    assert video.shape[-3:] in ((3, 32, 32), (32, 32, 3)) and video.numel() >= 4 * 32 * 32 * 3
