@@ -65,9 +65,16 @@ class ShieldConfig:
     noncooperative_barrier: bool = True
     #: steps by which each agent perceives the other agents' states late (0: no delay)
     sensing_delay: int = 0
+    #: beyond the paper: each agent's training reward loses this times its squared correction
+    #: ``||u_safe - u_nominal||^2`` per step (0: off), so the policy learns to need the shield less
+    correction_penalty: float = 0.0
 
     def __post_init__(self) -> None:
         self.learn_from = choice(LearnFrom, self.learn_from, "shield.learn_from")
+        if not 0 <= self.correction_penalty < float("inf"):
+            raise ValueError(
+                f"shield.correction_penalty must be finite and >= 0, got {self.correction_penalty}"
+            )
         self.bound = choice(Bound, self.bound, "shield.bound")
         if self.learn_from == "nominal" and self.differentiable:
             raise ValueError(

@@ -28,6 +28,8 @@ def episode_stats(rollout: TensorDictBase, checkin_agents: list[int]) -> dict[st
         stats[f"reward_agent{i}"] = reward[..., i].sum(1)
     for kind in ("agent", "obstacle", "wall"):
         stats[f"violations_{kind}"] = agents[f"violation_{kind}"].sum((1, 2, 3))
+    # the paper's collision episode: an agent within d_s of another agent or an obstacle
+    stats["entity_collision"] = (stats["violations_agent"] + stats["violations_obstacle"]) > 0
     stats["checkins"] = agents["targets_reached"][:, -1, list(checkin_agents), 0].sum(-1)
     if "shield_intervened" in agents.keys():
         stats["shield_interventions"] = agents["shield_intervened"].sum((1, 2, 3))

@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from safe_marl.algorithms import make_maddpg
 from safe_marl.builders import make_differentiable_shield, make_env, shield_state_keys
-from safe_marl.config import Config
+from safe_marl.config import Config, ShieldConfig
 from safe_marl.metrics import episode_stats
 
 CHECKPOINT = "checkpoint.pt"
@@ -74,14 +74,29 @@ def _truncate_table(path: Path, episodes: int) -> None:
 
 
 def evaluate(
-    cfg: Config, policy: TensorDictModuleBase, episodes: int, seed: int
+    cfg: Config, policy: TensorDictModuleBase, episodes: int, seed: int, shielded: bool = True
 ) -> tuple[dict[str, float], TensorDictBase]:
-    """Deterministic-policy episodes on separate seeded envs; returns stats and trajectories."""
-    env = make_env(cfg.env, cfg.shield, episodes, seed, cfg.device)
+    """Deterministic-policy episodes on separate seeded envs, through the run's shield or
+    (``shielded=False``) without it; returns stats and trajectories."""
+    shield = cfg.shield if shielded else ShieldConfig(enabled=False)
+    env = make_env(cfg.env, shield, episodes, seed, cfg.device)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.rollout(cfg.env.max_steps, policy, break_when_any_done=False)
     stats = episode_stats(td, cfg.env.checkin_agents)
     return {k: float(v.float().mean()) for k, v in stats.items()}, td
+
+
+def evaluations(
+    cfg: Config, policy: TensorDictModuleBase, seed: int
+) -> tuple[dict[str, float], TensorDictBase]:
+    """:func:`evaluate` through the shield and, for a shielded run, without it (its stats as
+    ``shield_off_*``: would the policy be safe without its shield?); the shielded
+    trajectories."""
+    stats, trajectories = evaluate(cfg, policy, cfg.train.eval_episodes, seed)
+    if cfg.shield.enabled:
+        off, _ = evaluate(cfg, policy, cfg.train.eval_episodes, seed, shielded=False)
+        stats |= {f"shield_off_{k}": v for k, v in off.items()}
+    return stats, trajectories
 
 
 def hparams(cfg: Config) -> dict[str, int | float | str | bool]:
@@ -214,7 +229,14 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                 batch.set(("agents", "action"), batch.get(("next", "agents", "shield_action")))
             transitions = batch.reshape(-1).select(*keys)
             reward_key = ("next", "agents", "reward")
-            transitions.set(reward_key, transitions.get(reward_key) * cfg.algorithm.reward_scale)
+            reward = transitions.get(reward_key)
+            if cfg.shield.enabled and cfg.shield.correction_penalty:
+                # the nominal policy pays for what the shield had to change (beyond the paper)
+                correction = batch.get(("next", "agents", "shield_correction")).reshape(
+                    reward.shape
+                )
+                reward = reward - cfg.shield.correction_penalty * correction**2
+            transitions.set(reward_key, reward * cfg.algorithm.reward_scale)
             replay.extend(transitions)
             for _ in range(cfg.algorithm.updates_per_batch):
                 losses = algo.loss(replay.sample())
@@ -243,9 +265,8 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                 and episode % cfg.train.eval_every < take
                 and episode < cfg.train.episodes
             ):
-                ev, _ = evaluate(cfg, algo.policy, cfg.train.eval_episodes, cfg.seed + 10_000)
-                for key, value in ev.items():
-                    logger.log_scalar(f"eval/{key}", value, step=episode)
+                for name, value in evaluations(cfg, algo.policy, cfg.seed + 10_000)[0].items():
+                    logger.log_scalar(f"eval/{name}", value, step=episode)
             if episode >= cfg.train.episodes or (
                 cfg.train.checkpoint_every and episode % cfg.train.checkpoint_every < take
             ):
@@ -268,7 +289,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
         csv_file.close()
         collector.shutdown()
 
-    final, trajectories = evaluate(cfg, algo.policy, cfg.train.eval_episodes, cfg.seed + 20_000)
+    final, trajectories = evaluations(cfg, algo.policy, cfg.seed + 20_000)
     save_atomically(
         trajectories.select("agents", "obstacles", ("next", "agents")).cpu(),
         run_dir / "final_eval.pt",
