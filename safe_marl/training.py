@@ -86,6 +86,13 @@ def evaluate(
     return {k: float(v.float().mean()) for k, v in stats.items()}, td
 
 
+def penalised(reward: torch.Tensor, correction: torch.Tensor, penalty: float) -> torch.Tensor:
+    """The training reward with the shield's corrections paid for (beyond the paper):
+    ``r - penalty ||u_safe - u_nominal||^2`` per agent-step, so that the nominal policy learns
+    to need the shield less. ``correction`` is the shield's ``shield_correction``."""
+    return reward - penalty * correction**2
+
+
 def evaluations(
     cfg: Config, policy: TensorDictModuleBase, seed: int
 ) -> tuple[dict[str, float], TensorDictBase]:
@@ -231,11 +238,10 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
             reward_key = ("next", "agents", "reward")
             reward = transitions.get(reward_key)
             if cfg.shield.enabled and cfg.shield.correction_penalty:
-                # the nominal policy pays for what the shield had to change (beyond the paper)
-                correction = batch.get(("next", "agents", "shield_correction")).reshape(
-                    reward.shape
+                correction = batch.get(("next", "agents", "shield_correction"))
+                reward = penalised(
+                    reward, correction.reshape(reward.shape), cfg.shield.correction_penalty
                 )
-                reward = reward - cfg.shield.correction_penalty * correction**2
             transitions.set(reward_key, reward * cfg.algorithm.reward_scale)
             replay.extend(transitions)
             for _ in range(cfg.algorithm.updates_per_batch):
