@@ -146,3 +146,25 @@ def test_a_sweep_over_a_setting_gives_a_row_per_value_and_a_crashed_run_is_skipp
         "MADDPG-CBF (shield.barrier.gamma=1)",
         "MADDPG-CBF (shield.barrier.gamma=4)",
     }
+
+
+def test_the_shield_off_table_reads_each_runs_final_evaluation_without_the_shield(tmp_path):
+    import json
+
+    from safe_marl.experiments.report import shield_off_table
+
+    make_run(tmp_path / "0", 0, True, [40, 40, 40, 40], [0, 0, 0, 0], [0, 0, 1, 3])
+    summary = {
+        "final_eval_shield_off_collision": 1.0,
+        "final_eval_shield_off_entity_collision": 0.25,
+        "final_eval_shield_off_violations_wall": 12.0,
+        "final_eval_shield_off_checkins": 0.5,
+    }
+    (tmp_path / "0" / "summary.json").write_text(json.dumps(summary))
+    config = OmegaConf.load(tmp_path / "0" / ".hydra" / "config.yaml")
+    config.env.max_steps, config.env.n_agents = 10, 2
+    OmegaConf.save(config, tmp_path / "0" / ".hydra" / "config.yaml")
+    lines = shield_off_table(load_runs(tmp_path))
+    # last 10% of 4 episodes = the last one: 3 check-ins, 5 interventions of 20 agent-steps
+    assert lines[-1] == "| MADDPG-CBF | 0 | 3.00 | 25.0% | 25% | 12.0 | 0.50 |"
+    assert shield_off_table(load_runs(tmp_path / "0")) == lines  # one folder, same table

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -189,6 +190,57 @@ def trajectory_figure(run: Run, path: Path, window: slice | None = None, title: 
     fig.savefig(path, dpi=80)
 
 
+def shield_off_table(runs: list[Run]) -> list[str]:
+    """Markdown: per label, over its seeds, training collision episodes, Patrolman II check-ins
+    and the intervention rate over the last 10% of training, and the final evaluation without
+    the shield (``summary.json``'s ``final_eval_shield_off_*``; an unshielded run's own final
+    evaluation): collision episodes the paper's way (agents and obstacles), wall violation steps
+    and check-ins per episode. Empty unless some run has a shield-off evaluation."""
+    summaries = {
+        r.folder: json.loads((r.folder / "summary.json").read_text())
+        for r in runs
+        if (r.folder / "summary.json").exists()
+    }
+    if not any("final_eval_shield_off_collision" in x for x in summaries.values()):
+        return []
+    lines = [
+        "",
+        "| | training collision episodes | check-ins, last 10% | interventions, last 10% | "
+        "without the shield: collision episodes (agents, obstacles) | wall violation steps "
+        "| check-ins |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for label in sorted({r.label for r in runs}):
+        own = [r for r in runs if r.label == label]
+        last = [slice(-max(1, len(r.columns["checkins"]) // 10), None) for r in own]
+        checkins = np.concatenate(
+            [r.columns["checkins"][t] for r, t in zip(own, last, strict=True)]
+        )
+        interventions = ""
+        if "shield_interventions" in own[0].columns:
+            env = own[0].config["env"]
+            per_step = np.concatenate(
+                [r.columns["shield_interventions"][t] for r, t in zip(own, last, strict=True)]
+            ) / (env["max_steps"] * env["n_agents"])
+            interventions = f"{per_step.mean():.1%}"
+        final = [summaries[r.folder] for r in own if r.folder in summaries]
+        prefix = (
+            "final_eval_shield_off_"
+            if "final_eval_shield_off_collision" in final[0]
+            else ("final_eval_")
+        )
+        off = [
+            np.mean([x[f"{prefix}{k}"] for x in final])
+            for k in ("entity_collision", "violations_wall", "checkins")
+        ]
+        lines.append(
+            f"| {label} | {sum(int(r.columns['collision'].sum()) for r in own):,} | "
+            f"{checkins.mean():.2f} | {interventions} | {off[0]:.0%} | {off[1]:.1f} | "
+            f"{off[2]:.2f} |"
+        )
+    return lines
+
+
 def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Path:
     """Table I, Figs. 4-7 and the summary of the runs below ``folder`` into ``out`` (default:
     ``folder``); returns the Markdown path."""
@@ -275,6 +327,7 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
             f"({np.concatenate(checkins).mean():.3f}) | "
             f"{stabilisation_episode(c['smooth'])} | {level:,.0f} |"
         )
+    lines += shield_off_table(runs)
     lines += [
         "",
         "![Fig. 4](fig4_reward.png) ![Fig. 5](fig5_trajectories.png)",
