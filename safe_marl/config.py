@@ -61,7 +61,7 @@ class ShieldConfig:
     #: run the QP search through torch.compile (faster on large batches; compiles for ~10-30 s)
     compile: bool = False
     #: use the non-cooperative barrier against the env's non-cooperative agents (false: treat
-    #: them as cooperative, the comparison of README "Non-cooperative agents")
+    #: them as cooperative, the comparison in docs/beyond.md)
     noncooperative_barrier: bool = True
     #: steps by which each agent perceives the other agents' states late (0: no delay)
     sensing_delay: int = 0

@@ -25,7 +25,7 @@ from torch import Tensor
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, Transform, TransformedEnv
 
-from safe_marl.safety.constraints import BarrierConfig
+from safe_marl.safety.constraints import BarrierConfig, sampled_data_margin
 from safe_marl.safety.shield import CBFSafetyFilter, CBFShield
 
 GROUP = "agents"
@@ -250,7 +250,7 @@ def vmas_filter_params(
     if not math.isfinite(v_max):
         raise ValueError("no speed bound: set drag > 0 or max_speed")
     drag_rate = k.drag / k.dt
-    margin = 2 * corner * k.dt**2  # = sampled_data_margin(corner, dt)
+    margin = sampled_data_margin("inverse", corner, k.dt)
     return VmasFilterParams(
         agent_radius=k.agent_radius,
         a_max=k.u_range,

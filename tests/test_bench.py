@@ -1,4 +1,4 @@
-"""The benchmark's quick mode runs every part and writes the JSON the README tables come from
+"""The benchmark's quick mode runs every part and writes the JSON the performance tables come from
 (its timings are not asserted: this machine is shared and noisy)."""
 
 from __future__ import annotations

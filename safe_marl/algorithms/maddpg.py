@@ -81,7 +81,7 @@ class MADDPG:
 
 
 def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None = None) -> MADDPG:
-    """Assemble MADDPG for ``env`` (its ``"agents"`` group, README "The patrol task").
+    """Assemble MADDPG for ``env`` (its ``"agents"`` group, README "Data contract").
 
     Args:
         safety_module: if given (a :func:`~safe_marl.safety.make_safety_module`), the *loss*

@@ -26,7 +26,7 @@ GROUP = "agents"
 
 
 class PatrolEnv(EnvBase):
-    """Batched patrol task (paper, Section V), data contract in the README ("The patrol task").
+    """Batched patrol task (paper, Section V), data contract in the README ("Data contract").
 
     ``batch_size = [num_envs]``; per-agent entries live in the ``"agents"`` group. Dynamics are
     the exact zero-order-hold double integrator. Actions longer than ``a_max`` are scaled radially

@@ -117,7 +117,7 @@ def _box_qp(u: torch.Tensor, A: torch.Tensor, b: torch.Tensor, a_max: float = 1.
 
 
 def _qpth() -> Callable | None:
-    """qpth's batched primal-dual interior-point QP layer, if installed (README, Benchmarks)."""
+    """qpth's batched primal-dual interior-point QP layer, if installed (docs/performance.md)."""
     if importlib.util.find_spec("qpth") is None:
         return None
     from qpth.qp import QPFunction

@@ -84,7 +84,7 @@ class BarrierConfig:
         neighbour_lag: seconds by which the perceived neighbour states lag (a sensing delay);
             they are predicted forward at constant velocity by this much.
         neighbour_margin: extra distance added to ``D`` of agent-agent rows only, to absorb
-            the error of that prediction (README, "Beyond the paper").
+            the error of that prediction (docs/beyond.md).
         fallback_weight: when an agent's rows are infeasible, the least-violation fallback
             relaxes the rows against obstacles, walls and non-cooperative agents by this
             fraction of the slack it gives the cooperative neighbours' rows (whose other half
