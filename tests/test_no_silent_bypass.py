@@ -192,3 +192,9 @@ def test_resuming_with_fewer_episodes_than_the_run_has_is_refused(tmp_path):
     torch.save({"config": {}, "episodes": 10, "loss": {}}, tmp_path / "checkpoint.pt")
     with pytest.raises(ValueError, match="already has 10 episodes"):
         train(cfg, tmp_path)
+
+
+def test_k_nearest_is_refused_where_it_would_break_the_pair_split():
+    with pytest.raises(ValueError, match="k_nearest with barrier='discrete'"):
+        CBFSafetyFilter(0.05, 1.0, BarrierConfig(k_nearest=4))
+    assert CBFSafetyFilter(0.05, 1.0, BarrierConfig(k_nearest=4, barrier="inverse")).barrier

@@ -184,8 +184,8 @@ def test_sensing_radius_masks_rows_and_k_nearest_keeps_k():
     assert (A[0, 0, 0] != 0).any() and b[0, 0, 0] != 1
     assert A[0, 0, 1].eq(0).all() and b[0, 0, 1] == 1
     # k nearest: only their rows are kept (gathered), so the row count is k, not n - 1
-    A_all, b_all, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig())
-    A, b, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(k_nearest=1))
+    A_all, b_all, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(barrier="inverse"))
+    A, b, _, _ = collision_rows(p, v, 0.05, 1.0, BarrierConfig(k_nearest=1, barrier="inverse"))
     assert A.shape == (1, 3, 1, 2) and (A != 0).any(-1).all()
     # every agent's nearest is the first of its others: agent 1 for 0, agent 0 for 1 and 2
     torch.testing.assert_close(A[..., 0, :], A_all[..., 0, :])

@@ -348,7 +348,7 @@ def bench_scaling(
             if (k is not None and k >= n + 2) or (k is None and n > all_pairs_max):
                 continue  # all pairs already / all pairs too costly (their rows grow with n)
             row = dict(agents=n, k_nearest=k if k is not None else "all")
-            barrier = BarrierConfig(k_nearest=k)
+            barrier = BarrierConfig(k_nearest=k, barrier="inverse", gamma=1.0)
             if n in shield_agents:
                 pos, vel = _grid_states(envs, n)
                 act = torch.randn(envs, n, 2, generator=torch.Generator().manual_seed(0))

@@ -78,6 +78,13 @@ class CBFSafetyFilter(nn.Module):
             )
         self.agent_radius, self.a_max = agent_radius, a_max
         self.barrier = barrier or BarrierConfig()
+        b = self.barrier
+        if b.k_nearest is not None and b.barrier == "discrete" and b.cooperation == "split":
+            raise ValueError(
+                "k_nearest with barrier='discrete': each pair splits its gap, so both agents must "
+                "see each other, which keeping only the k nearest does not ensure (unsafe); use "
+                "sensing_radius, or barrier='inverse'"
+            )
         self.arena_half_size = arena_half_size
         self.action_scale, self.drag, self.bound = action_scale, drag, bound
         self.compile = compile
