@@ -291,16 +291,7 @@ def component_rows(
     """:func:`collision_rows` on a component-first :class:`SafetyState`
     (:meth:`SafetyState.components`); returns ``A`` ``[d, K, n, *B]``, ``b`` and ``weight``
     ``[K, n, *B]`` and ``out_of_domain`` ``[n, *B]``."""
-    (
-        position,
-        velocity,
-        obstacle_position,
-        obstacle_radius,
-        neighbour_acceleration,
-        noncooperative,
-        neighbour_position,
-        neighbour_velocity,
-    ) = state
+    position, velocity, noncooperative = state.position, state.velocity, state.noncooperative
     d, n, *batch = position.shape
     cfg = config
     full = torch.tensor(a_max, dtype=position.dtype, device=position.device)
@@ -317,8 +308,8 @@ def component_rows(
     rows, rhs, weights, gaps, out = [], [], [], [], position.new_zeros(n, *batch)
 
     if n > 1:
-        p_nb = position if neighbour_position is None else neighbour_position
-        v_nb = velocity if neighbour_velocity is None else neighbour_velocity
+        p_nb = position if state.neighbour_position is None else state.neighbour_position
+        v_nb = velocity if state.neighbour_velocity is None else state.neighbour_velocity
         p_nb = p_nb + cfg.neighbour_lag * v_nb  # constant-velocity prediction over the lag
         dp = _separated(position.unsqueeze(1) - _neighbour_slots(p_nb))  # [d, n - 1, n, *B]
         dv = velocity.unsqueeze(1) - _neighbour_slots(v_nb)
@@ -341,9 +332,9 @@ def component_rows(
         if cfg.cooperation == "split" and cfg.barrier != "discrete":
             b = b * 0.5  # equal a_max: each agent enforces half (Wang, Ames, Egerstedt 2017)
         elif cfg.cooperation == "observed":
-            if neighbour_acceleration is None:
+            if state.neighbour_acceleration is None:
                 raise ValueError("cooperation='observed' needs neighbour_acceleration")
-            b = b + (row * _neighbour_slots(neighbour_acceleration)).sum(0)
+            b = b + (row * _neighbour_slots(state.neighbour_acceleration)).sum(0)
         weight = torch.ones_like(b)
         if noncooperative is not None and bool(noncooperative.any()):
             _, b_nc, _, ok_nc = noncooperative_barrier(
@@ -365,9 +356,9 @@ def component_rows(
         rows.append(row), rhs.append(b), weights.append(weight), gaps.append(gap)
         out = torch.maximum(out, group_out)
 
-    if obstacle_position is not None and obstacle_position.shape[1] > 0:
-        dp = position.unsqueeze(1) - obstacle_position.unsqueeze(2)  # [d, m, n, *B]
-        radius = obstacle_radius.unsqueeze(1)
+    if state.obstacle_position is not None and state.obstacle_position.shape[1] > 0:
+        dp = position.unsqueeze(1) - state.obstacle_position.unsqueeze(2)  # [d, m, n, *B]
+        radius = state.obstacle_radius.unsqueeze(1)
         dv = velocity.unsqueeze(1).expand_as(dp)
         row, b, _, ok = pair_barrier(
             dp,
