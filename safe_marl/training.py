@@ -244,13 +244,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                 )
             transitions.set(reward_key, reward * cfg.algorithm.reward_scale)
             replay.extend(transitions)
-            for _ in range(cfg.algorithm.updates_per_batch):
-                losses = algo.loss(replay.sample())
-                (losses["loss_actor"] + losses["loss_value"]).backward()
-                torch.nn.utils.clip_grad_norm_(algo.loss.parameters(), cfg.algorithm.max_grad_norm)
-                algo.optimiser.step()
-                algo.optimiser.zero_grad()
-                algo.target_updater.step()
+            losses = algo.learn(replay, cfg.algorithm.updates_per_batch, cfg.algorithm.batch_size)
             algo.explore[1].step(batch.numel())
             collector.update_policy_weights_()
 

@@ -5,11 +5,15 @@ a centralised ``MultiAgentMLP`` critic, ``DDPGLoss`` with target networks and TD
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from enum import StrEnum
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
+from torchrl.data import ReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.modules import (
     AdditiveGaussianModule,
@@ -20,9 +24,27 @@ from torchrl.modules import (
 )
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
-from safe_marl.checks import require_finite
+from safe_marl.algorithms.networks import BatchedMLP
+from safe_marl.checks import choice, require_finite
 
 GROUP = "agents"
+
+
+class Activation(StrEnum):
+    """The hidden layers' activation (:attr:`MADDPGConfig.activation`)."""
+
+    relu = "relu"
+    tanh = "tanh"
+
+
+ACTIVATIONS = {Activation.relu: nn.ReLU, Activation.tanh: nn.Tanh}
+
+
+class Networks(StrEnum):
+    """How the per-agent networks are computed (:attr:`MADDPGConfig.networks`)."""
+
+    batched = "batched"
+    multiagent_mlp = "multiagent_mlp"
 
 
 @dataclass
@@ -33,8 +55,14 @@ class MADDPGConfig:
 
     centralised_critic: bool = True  # false: independent DDPG
     share_parameters: bool = False  # one parameter set per agent (MADDPG)
+    #: ``batched``: :class:`~safe_marl.algorithms.networks.BatchedMLP`; ``multiagent_mlp``:
+    #: TorchRL's ``MultiAgentMLP`` (same networks, vmapped; the one that shares parameters)
+    networks: Networks = Networks.batched
+    #: run the update through torch.compile (compiles for ~15 s, then ~1.6x the eager rate)
+    compile: bool = False
     hidden: int = 64  # openai/maddpg: 2 layers of 64 units
     depth: int = 2
+    activation: Activation = Activation.tanh  # TorchRL MADDPG example (openai/maddpg: relu)
     lr: float = 1e-3  # openai/maddpg: 1e-2 at one update per 100 steps
     gamma: float = 0.95  # openai/maddpg
     tau: float = 0.01  # openai/maddpg soft target update
@@ -51,6 +79,8 @@ class MADDPGConfig:
 
     def __post_init__(self) -> None:
         require_finite(self)
+        self.networks = choice(Networks, self.networks, "algorithm.networks")
+        self.activation = choice(Activation, self.activation, "algorithm.activation")
         for name in ("lr", "gamma", "tau", "max_grad_norm", "sigma_init", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"algorithm.{name} must be > 0, got {getattr(self, name)}")
@@ -79,6 +109,75 @@ class MADDPG:
     target_updater: SoftUpdate
     optimiser: torch.optim.Optimizer
 
+    #: one gradient step on a sampled batch, returning the two losses (:func:`make_update`)
+    update: Callable[[TensorDictBase], TensorDictBase]
+
+    def learn(self, replay: ReplayBuffer, updates: int, batch_size: int) -> TensorDictBase:
+        """``updates`` gradient steps on minibatches of ``replay``; returns the last losses.
+
+        The minibatches are drawn in one call: the buffer does not change between the steps,
+        so this is the same distribution as one draw per step, with one call's overhead."""
+        batches = replay.sample(updates * batch_size).reshape(updates, batch_size)
+        for batch in batches.unbind(0):
+            losses = self.update(batch)
+        return losses
+
+
+def make_update(
+    loss: DDPGLoss,
+    optimiser: torch.optim.Optimizer,
+    target_updater: SoftUpdate,
+    max_grad_norm: float,
+) -> Callable[[TensorDictBase], TensorDictBase]:
+    """One gradient step of actor and critic (one backward through both losses, clipped
+    jointly), the optimiser step and the soft target update."""
+    parameters = list(loss.parameters())
+
+    def update(batch: TensorDictBase) -> TensorDictBase:
+        losses = loss(batch)
+        (losses["loss_actor"] + losses["loss_value"]).backward()
+        torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
+        optimiser.step()
+        optimiser.zero_grad()
+        target_updater.step()
+        return losses.select("loss_actor", "loss_value").detach()
+
+    return update
+
+
+def _network(
+    cfg: MADDPGConfig,
+    n_agents: int,
+    in_features: int,
+    out_features: int,
+    centralised: bool,
+    device: torch.device,
+) -> nn.Module:
+    """One network per agent: :class:`BatchedMLP`, or TorchRL's ``MultiAgentMLP`` (which also
+    shares parameters)."""
+    if cfg.networks == Networks.batched and not cfg.share_parameters:
+        return BatchedMLP(
+            n_agents,
+            in_features,
+            out_features,
+            cfg.hidden,
+            cfg.depth,
+            centralised,
+            ACTIVATIONS[cfg.activation],
+            device,
+        )
+    return MultiAgentMLP(
+        n_agent_inputs=in_features,
+        n_agent_outputs=out_features,
+        n_agents=n_agents,
+        centralised=centralised,
+        share_params=cfg.share_parameters,
+        device=device,
+        depth=cfg.depth,
+        num_cells=cfg.hidden,
+        activation_class=ACTIVATIONS[cfg.activation],
+    )
+
 
 def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None = None) -> MADDPG:
     """Assemble MADDPG for ``env`` (its ``"agents"`` group, README "Data contract").
@@ -93,24 +192,20 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
     obs_dim = env.full_observation_spec_unbatched[GROUP, "observation"].shape[-1]
     device = env.device
 
-    actor_net = MultiAgentMLP(
-        n_agent_inputs=obs_dim,
-        n_agent_outputs=act_dim,
-        n_agents=n_agents,
-        centralised=False,
-        share_params=cfg.share_parameters,
-        device=device,
-        depth=cfg.depth,
-        num_cells=cfg.hidden,
-        activation_class=nn.Tanh,
-    )
+    actor_net = _network(cfg, n_agents, obs_dim, act_dim, False, device)
     policy = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "param")]),
         spec=action_spec,
         in_keys=[(GROUP, "param")],
         out_keys=[(GROUP, "action")],
         distribution_class=TanhDelta,
-        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        # safe=False: TanhDelta's clamped tanh refuses torch.compile; a deterministic actor
+        # needs no atanh
+        distribution_kwargs={
+            "low": action_spec.space.low,
+            "high": action_spec.space.high,
+            "safe": False,
+        },
         return_log_prob=False,
     )
     explore = TensorDictSequential(
@@ -124,17 +219,7 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
             device=device,
         ),
     )
-    critic_net = MultiAgentMLP(
-        n_agent_inputs=obs_dim + act_dim,
-        n_agent_outputs=1,
-        n_agents=n_agents,
-        centralised=cfg.centralised_critic,
-        share_params=cfg.share_parameters,
-        device=device,
-        depth=cfg.depth,
-        num_cells=cfg.hidden,
-        activation_class=nn.Tanh,
-    )
+    critic_net = _network(cfg, n_agents, obs_dim + act_dim, 1, cfg.centralised_critic, device)
     critic = ValueOperator(
         critic_net,
         in_keys=[(GROUP, "observation"), (GROUP, "action")],
@@ -142,7 +227,11 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
     )
     loss_actor = policy if safety_module is None else TensorDictSequential(policy, safety_module)
     loss = DDPGLoss(
-        actor_network=loss_actor, value_network=critic, delay_value=True, loss_function="l2"
+        actor_network=loss_actor,
+        value_network=critic,
+        delay_actor=True,
+        delay_value=True,
+        loss_function="l2",
     )
     loss.set_keys(
         state_action_value=(GROUP, "state_action_value"),
@@ -152,5 +241,18 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
     )
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
     target_updater = SoftUpdate(loss, tau=cfg.tau)
-    optimiser = torch.optim.Adam(loss.parameters(), cfg.lr)
-    return MADDPG(policy, explore, loss, target_updater, optimiser)
+    # foreach: one kernel per step for all parameters instead of one per parameter
+    optimiser = torch.optim.Adam(loss.parameters(), cfg.lr, foreach=True)
+    update = make_update(loss, optimiser, target_updater, cfg.max_grad_norm)
+    if cfg.compile:
+        update = torch.compile(
+            update,
+            options={
+                # tanh as 2 / (1 + exp(-2x)) - 1: inductor's CPU tanh is several times slower
+                "cpp.use_decompose_tanh": True,
+                # the update's Python state (lr, tau, clip norm, modules) is fixed for a run:
+                # checking only tensor guards saves their evaluation at every call
+                "guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe,
+            },
+        )
+    return MADDPG(policy, explore, loss, target_updater, optimiser, update)

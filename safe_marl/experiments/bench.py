@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import dataclasses
 import functools
 import importlib.util
 import json
@@ -34,7 +35,11 @@ from pathlib import Path
 import numpy as np
 import torch
 from hydra import compose, initialize_config_dir
+from tensordict import TensorDictBase
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase
 
+from safe_marl.algorithms.maddpg import MADDPGConfig, Networks, make_maddpg
 from safe_marl.builders import make_env
 from safe_marl.config import Config, ShieldConfig, register_configs, to_config
 from safe_marl.envs import PatrolConfig
@@ -487,6 +492,82 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
     return out
 
 
+def alternating_medians(fns: dict[str, Callable[[], object]], calls: int) -> dict[str, float]:
+    """Median seconds per call of each of ``fns``, called in turn ``calls`` times each (after
+    a warm-up round), so that the machine's load drifts over all of them alike."""
+    for fn in fns.values():
+        fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(calls):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def _transitions(num_envs: int) -> tuple[EnvBase, TensorDictBase]:
+    """One collected batch of the unshielded patrol task (the training batch, random actor)."""
+    cfg = _config(["+experiment=patrol_maddpg"])
+    env = make_env(cfg.env, cfg.shield, num_envs, 0)
+    algo = make_maddpg(env, cfg.algorithm)
+    with torch.no_grad():
+        batch = env.rollout(cfg.env.max_steps, algo.explore, break_when_any_done=False)
+    return env, batch.reshape(-1)
+
+
+def bench_update(calls: int) -> list[dict]:
+    """Gradient updates per second: the project's ``MADDPG.update`` (``DDPGLoss`` on the
+    replay buffer's samples) next to :class:`PlainMADDPG`, the same update in plain PyTorch,
+    called in turn; batch 1,024, 2 agents, 2 x 64 tanh units."""
+    from safe_marl.experiments.plain_maddpg import PlainMADDPG
+
+    env, batch = _transitions(50)
+    cfg = MADDPGConfig()
+    keys = [
+        ("agents", "observation"),
+        ("agents", "action"),
+        *(("next", "agents", k) for k in ("observation", "reward", "done", "terminated")),
+    ]
+    replay = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(len(batch)), batch_size=cfg.batch_size
+    )
+    replay.extend(batch.select(*keys))
+    n_agents, act_dim = env.full_action_spec_unbatched["agents", "action"].shape
+    plain = PlainMADDPG(
+        n_agents,
+        env.full_observation_spec_unbatched["agents", "observation"].shape[-1],
+        act_dim,
+        env.config.a_max,
+        cfg,
+        {
+            "obs": batch["agents", "observation"],
+            "action": batch["agents", "action"],
+            "next_obs": batch["next", "agents", "observation"],
+            "reward": batch["next", "agents", "reward"],
+            "terminated": batch["next", "agents", "terminated"],
+        },
+    )
+    updates = cfg.updates_per_batch  # each call: the gradient steps of one collected batch
+
+    def plain_steps() -> None:
+        for _ in range(updates):
+            plain.update()
+
+    fns: dict[str, Callable[[], object]] = {"plain PyTorch": plain_steps}
+    variants = [dict(networks=n) for n in Networks] + [dict(compile=True)]
+    for variant in variants:
+        algo = make_maddpg(env, dataclasses.replace(cfg, **variant))
+        name = ", ".join(f"{k}={getattr(v, 'value', v)}" for k, v in variant.items())
+        fns[f"project, {name}"] = functools.partial(algo.learn, replay, updates, cfg.batch_size)
+    medians = {k: s / updates for k, s in alternating_medians(fns, calls).items()}
+    plain_s = medians["plain PyTorch"]
+    return [
+        dict(update=name, updates_per_s=1 / s, ms=1e3 * s, vs_plain=plain_s / s)
+        for name, s in medians.items()
+    ]
+
+
 # --------------------------------------------------------------------------------------------
 
 
@@ -540,6 +621,7 @@ TABLES = {
             "env_shield_us_per_agent",
         ],
     ),
+    "update": ("MADDPG update: project / plain PyTorch, called in turn", None),
     "training": ("Training: short runs (shares of wall time from cProfile) and whole runs", None),
 }
 
@@ -614,6 +696,7 @@ def main(argv: list[str] | None = None) -> dict:
             steps=3 if quick else 5,
             repeats=3,
         ),
+        "update": lambda: bench_update(calls=3 if quick else 20),
         "training": lambda: bench_training(
             ["patrol_cbf", "patrol_maddpg"], episodes=50 if quick else 500, full_run=args.full_run
         ),

@@ -1,0 +1,92 @@
+"""MADDPG's parts: per-agent networks, what each loss trains, the update and its compiled form."""
+
+import dataclasses
+
+import pytest
+import torch
+from torch import nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from safe_marl.algorithms.maddpg import MADDPGConfig, Networks, make_maddpg
+from safe_marl.algorithms.networks import BatchedMLP
+from safe_marl.builders import make_env
+from safe_marl.config import ShieldConfig
+from safe_marl.envs import PatrolConfig
+
+KEYS = [
+    ("agents", "observation"),
+    ("agents", "action"),
+    *(("next", "agents", k) for k in ("observation", "reward", "done", "terminated")),
+]
+
+
+@pytest.fixture(scope="module")
+def env_and_data():
+    env = make_env(PatrolConfig(), ShieldConfig(enabled=False), 4, 0)
+    algo = make_maddpg(env, MADDPGConfig())
+    with torch.no_grad():
+        data = env.rollout(20, algo.explore, break_when_any_done=False)
+    return env, data.reshape(-1).select(*KEYS)
+
+
+@pytest.mark.parametrize("centralised", [False, True])
+def test_batched_mlp_computes_one_linear_stack_per_agent(centralised):
+    torch.manual_seed(0)
+    n, d_in, d_out = 3, 5, 2
+    net = BatchedMLP(n, d_in, d_out, hidden=8, depth=2, centralised=centralised)
+    x = torch.randn(4, 7, n, d_in)
+    out = net(x)
+    assert out.shape == (4, 7, n, d_out)
+    for i in range(n):
+        layers = []
+        for k, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
+            linear = nn.Linear(*w.shape[1:])
+            linear.weight.data, linear.bias.data = w[i].T, b[i, 0]
+            layers += [linear] + ([nn.Tanh()] if k < len(net.weights) - 1 else [])
+        agent_in = x.flatten(-2) if centralised else x[..., i, :]
+        torch.testing.assert_close(out[..., i, :], nn.Sequential(*layers)(agent_in))
+
+
+@pytest.mark.parametrize("networks", list(Networks))
+def test_the_value_loss_does_not_train_the_actor(env_and_data, networks):
+    # the TD target reads the target actor: were it the online one, the critic's loss would
+    # move the policy toward actions whose value matches the target instead of maximising Q
+    env, data = env_and_data
+    algo = make_maddpg(env, MADDPGConfig(networks=networks))
+    losses = algo.loss(data[:64])
+    actor = list(algo.loss.actor_network_params.values(True, True))
+    assert all(
+        g is None for g in torch.autograd.grad(losses["loss_value"], actor, allow_unused=True)
+    )
+    assert all(
+        g is not None and g.abs().sum() > 0
+        for g in torch.autograd.grad(losses["loss_actor"], actor, allow_unused=True)
+    )
+
+
+def test_learn_takes_one_optimiser_step_per_update_and_moves_the_targets(env_and_data):
+    env, data = env_and_data
+    algo = make_maddpg(env, MADDPGConfig(batch_size=32))
+    replay = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=32)
+    replay.extend(data)
+    targets = algo.loss.target_value_network_params.clone()
+    algo.learn(replay, updates=3, batch_size=32)
+    steps = {int(s["step"]) for s in algo.optimiser.state.values()}
+    assert steps == {3}
+    moved = (algo.loss.target_value_network_params - targets).abs().sum()
+    assert float(sum(moved.values(True, True))) > 0
+
+
+@pytest.mark.slow
+def test_the_compiled_update_follows_the_eager_one(env_and_data):
+    env, data = env_and_data
+    g = torch.Generator().manual_seed(0)
+    batches = [data[torch.randint(len(data), (64,), generator=g)] for _ in range(20)]
+    params = {}
+    for compile in (False, True):
+        torch.manual_seed(0)
+        algo = make_maddpg(env, dataclasses.replace(MADDPGConfig(), compile=compile))
+        for batch in batches:
+            algo.update(batch.clone())
+        params[compile] = torch.cat([p.detach().flatten() for p in algo.loss.parameters()])
+    torch.testing.assert_close(params[True], params[False], rtol=0, atol=1e-5)
