@@ -13,7 +13,8 @@ def episode_stats(rollout: TensorDictBase, checkin_agents: list[int]) -> dict[st
     A *collision episode* has at least one step where some agent's gap is ``<= d_s`` (Table I).
     Rewards are the paper's (eqs. 19-20); ``training_reward`` adds the progress shaping.
     Violation counts are agent-steps by kind; check-ins are the last agent-wise
-    ``targets_reached`` of the ``checkin_agents`` (Patrolman II), summed.
+    ``targets_reached`` of the ``checkin_agents`` (Patrolman II), summed, and waypoints those
+    of the other agents (Patrolman I), averaged over them.
     """
     nxt = rollout["next"]
     agents = nxt["agents"]
@@ -30,7 +31,12 @@ def episode_stats(rollout: TensorDictBase, checkin_agents: list[int]) -> dict[st
         stats[f"violations_{kind}"] = agents[f"violation_{kind}"].sum((1, 2, 3))
     # the paper's collision episode: an agent within d_s of another agent or an obstacle
     stats["entity_collision"] = (stats["violations_agent"] + stats["violations_obstacle"]) > 0
-    stats["checkins"] = agents["targets_reached"][:, -1, list(checkin_agents), 0].sum(-1)
+    reached = agents["targets_reached"][:, -1, :, 0]  # [E, n] by the episode's end
+    checkin = torch.zeros(reached.shape[-1], dtype=torch.bool, device=reached.device)
+    checkin[list(checkin_agents)] = True
+    stats["checkins"] = reached[:, checkin].sum(-1)
+    # Patrolman I's random waypoints, per waypoint agent (0 when every agent checks in)
+    stats["waypoints"] = reached[:, ~checkin].sum(-1) / max(int((~checkin).sum()), 1)
     if "shield_intervened" in agents.keys():
         stats["shield_interventions"] = agents["shield_intervened"].sum((1, 2, 3))
         stats["shield_infeasible"] = agents["shield_infeasible"].sum((1, 2, 3))

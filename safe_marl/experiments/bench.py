@@ -568,6 +568,46 @@ def bench_update(calls: int) -> list[dict]:
     ]
 
 
+def bench_collection(sizes: list[int], batches: int) -> list[dict]:
+    """Training frames per second of TorchRL's ``Collector`` with the exploring MADDPG policy,
+    ``+experiment=patrol_cbf``'s shield against none, collected in turn; ``sizes`` are env
+    counts (50: the training batch), each batch one episode of every env."""
+    from torchrl.collectors import Collector
+
+    rows = []
+    for num_envs in sizes:
+        collectors = {}
+        for experiment in ("patrol_maddpg", "patrol_cbf", "patrol_cbf shield.compile=true"):
+            cfg = _config([f"+experiment={experiment.split()[0]}", *experiment.split()[1:]])
+            env = make_env(cfg.env, cfg.shield, num_envs, 0)
+            frames = num_envs * cfg.env.max_steps
+            collector = Collector(
+                env,
+                make_maddpg(env, cfg.algorithm).explore,
+                frames_per_batch=frames,
+                total_frames=-1,
+                auto_register_policy_transforms=False,
+            )
+            collectors[experiment] = (iter(collector), collector, frames)
+        medians = alternating_medians(
+            {name: functools.partial(next, it) for name, (it, _, _) in collectors.items()}, batches
+        )
+        for _, collector, _ in collectors.values():
+            collector.shutdown()
+        frames = collectors["patrol_cbf"][2]
+        rows.append(
+            dict(
+                envs=num_envs,
+                unshielded_frames_per_s=frames / medians["patrol_maddpg"],
+                shielded_frames_per_s=frames / medians["patrol_cbf"],
+                shielded_vs_unshielded=medians["patrol_maddpg"] / medians["patrol_cbf"],
+                compiled_vs_unshielded=medians["patrol_maddpg"]
+                / medians["patrol_cbf shield.compile=true"],
+            )
+        )
+    return rows
+
+
 # --------------------------------------------------------------------------------------------
 
 
@@ -622,6 +662,7 @@ TABLES = {
         ],
     ),
     "update": ("MADDPG update: project / plain PyTorch, called in turn", None),
+    "collection": ("Collection: shielded / unshielded training frames per second", None),
     "training": ("Training: short runs (shares of wall time from cProfile) and whole runs", None),
 }
 
@@ -697,6 +738,7 @@ def main(argv: list[str] | None = None) -> dict:
             repeats=3,
         ),
         "update": lambda: bench_update(calls=3 if quick else 20),
+        "collection": lambda: bench_collection([50, 1024], batches=3 if quick else 10),
         "training": lambda: bench_training(
             ["patrol_cbf", "patrol_maddpg"], episodes=50 if quick else 500, full_run=args.full_run
         ),

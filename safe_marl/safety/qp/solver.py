@@ -324,11 +324,8 @@ def finish(
     breaks a row; ``degenerate`` instances (:func:`degenerate_instances`) are flagged with
     action 0."""
     *solution, repair = fields
-    # an answer outside the bound (rows tangent to the ball) goes to the repair too
-    repair = repair | _outside_bound(solution[0], prepared, k_lin).int()
-    if degenerate is not None:  # never repaired: their NaNs have no least violation
-        repair = torch.where(degenerate, 0, repair)
-    fix = repair.nonzero().squeeze(-1)
+    flags = compiled(_to_repair) if compile else _to_repair
+    fix = flags(solution[0], repair, prepared, k_lin, degenerate).nonzero().squeeze(-1)
     if len(fix):
         bucket = _REPAIR_BUCKET if compile else len(fix)
         pad = -len(fix) % bucket
@@ -352,10 +349,26 @@ def finish(
                     chunk_size,
                 )
     action, infeasible, active_rows, norm_active, relaxation = solution
-    action, flagged = _bounded(action, prepared, k_lin, degenerate)
+    action, flagged = (compiled(_bounded) if compile else _bounded)(
+        action, prepared, k_lin, degenerate
+    )
     return QPSolution(
         action, infeasible.bool() | flagged, active_rows, norm_active.bool(), relaxation
     )
+
+
+def _to_repair(
+    action: Tensor,
+    repair: Tensor,
+    prepared: Sequence[Tensor],
+    k_lin: int,
+    degenerate: Tensor | None,
+) -> Tensor:
+    """The instances to solve again: those the pass flagged and those whose answer is outside
+    the bound (rows tangent to the ball), but not the degenerate ones (their NaNs have no
+    least violation)."""
+    repair = repair.bool() | _outside_bound(action, prepared, k_lin)
+    return repair if degenerate is None else repair & ~degenerate
 
 
 def _outside_bound(action: Tensor, prepared: Sequence[Tensor], k_lin: int) -> Tensor:
