@@ -26,7 +26,8 @@ from safe_marl.safety.constraints import (
     component_rows,
     sampled_data_margin,
 )
-from safe_marl.safety.qp import degenerate_instances, prepare_instances, solve_prepared
+from safe_marl.safety.qp import degenerate_instances, prepare_instances
+from safe_marl.safety.qp.solver import batch_pass, bounded, repaired, to_repair, unrolls
 
 #: diagnostics written next to the action, in the action's group, each ``[*B, n, 1]``
 DIAGNOSTICS = {
@@ -168,39 +169,35 @@ class CBFSafetyFilter(nn.Module):
                 if x is not None and x.dim() > 3
             }
         )
-        instances, outputs = (
-            (compiled(_prepared_instances), compiled(_agent_outputs))
+        searched, outputs = (
+            (compiled(_searched_instances), compiled(_agent_outputs))
             if self.compile
-            else (_prepared_instances, _agent_outputs)
+            else (_searched_instances, _agent_outputs)
         )
-        prepared, weight, out_of_domain, degenerate = instances(
-            action.reshape(envs, n, d), state, self, dtype
+        prepared, weight, out_of_domain, degenerate, solution, fix = searched(
+            action.reshape(envs, n, d), state, self, dtype, self.compile
         )
-        sol = solve_prepared(prepared, len(weight), weight, degenerate, self.compile)
-        return outputs(
-            sol.action,
-            prepared[0],
-            sol.infeasible,
-            sol.active_rows,
-            out_of_domain,
-            tuple(batch),
-            action.dtype,
-        )
+        k_lin = len(weight)
+        solution = repaired(solution, prepared, fix, k_lin, weight, compile=self.compile)
+        return outputs(solution, prepared, k_lin, degenerate, out_of_domain, tuple(batch), dtype)
 
 
 def _agent_outputs(
-    action: Tensor,
-    nominal: Tensor,
-    infeasible: Tensor,
-    active_rows: Tensor,
+    solution: Sequence[Tensor],
+    prepared: Sequence[Tensor],
+    k_lin: int,
+    degenerate: Tensor,
     out_of_domain: Tensor,
     batch: tuple[int, ...],
     dtype: torch.dtype,
 ) -> tuple[Tensor, ...]:
-    """:meth:`CBFSafetyFilter.forward`'s outputs, each ``[*B, n, ...]``, from the solution's
-    agent-major fields (instance ``i * envs + e``: ``action`` ``[N, d]``, flags ``[N]``), the
-    bounded nominal actions ``[d, N]`` and ``out_of_domain`` ``[n, envs]``: one graph under
-    ``compile``."""
+    """:meth:`CBFSafetyFilter.forward`'s outputs, each ``[*B, n, ...]``, from the repaired
+    solution's agent-major fields (instance ``i * envs + e``: action ``[N, d]``, flags ``[N]``)
+    of the ``prepared`` instances and ``out_of_domain`` ``[n, envs]``, every action within the
+    bound (:func:`~safe_marl.safety.qp.solver.bounded`): one graph under ``compile``."""
+    action, infeasible, active_rows, _, _ = solution
+    action, flagged = bounded(action, prepared, k_lin, degenerate)
+    nominal = prepared[0]
     n = out_of_domain.shape[0]
     # component-first norms: a norm over a trailing dimension of 2 is scalar code
     correction = norm(action.T - nominal)
@@ -213,10 +210,24 @@ def _agent_outputs(
         per_agent(action).to(dtype),
         per_agent(intervened),
         per_agent(correction.detach().float()),
-        per_agent(infeasible),
+        per_agent(infeasible.bool() | flagged),
         per_agent(active_rows),
         per_agent(out_of_domain.flatten()),
     )
+
+
+def _searched_instances(
+    action: Tensor, state: SafetyState, shield: CBFSafetyFilter, dtype: torch.dtype, compile: bool
+) -> tuple[tuple[Tensor, ...], Tensor, Tensor, Tensor, list[Tensor], Tensor]:
+    """:func:`_prepared_instances` and the solver's pass over them
+    (:func:`~safe_marl.safety.qp.solver.batch_pass`, its search unrolled when ``compile``d and
+    small): the solution's fields and the instances to solve again
+    (:func:`~safe_marl.safety.qp.solver.to_repair`). One graph under ``compile``."""
+    prepared, weight, out_of_domain, degenerate = _prepared_instances(action, state, shield, dtype)
+    unroll = compile and unrolls(len(weight), action.shape[-1], shield.bound)
+    *solution, repair = batch_pass(*prepared, unroll=unroll)
+    fix = to_repair(solution[0], repair, prepared, len(weight), degenerate)
+    return prepared, weight, out_of_domain, degenerate, solution, fix
 
 
 def _prepared_instances(
@@ -376,20 +387,19 @@ class CBFShield(Transform):
                 )
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        self._check_keys({_as_tuple(k) for k in tensordict.keys(True, True)}, "tensordict")
-        tensordict.set(self.nominal_key, tensordict.get(self.action_key))
+        inputs = {name: tensordict.get(key) for name, key in self.filter_in_keys.items()}
+        action = tensordict.get(self.action_key)
+        if action is None or any(x is None for x in inputs.values()):  # a missing key: name it
+            self._check_keys({_as_tuple(k) for k in tensordict.keys(True, True)}, "tensordict")
+        tensordict.set(self.nominal_key, action)
         with torch.no_grad():
-            outputs = self.safety_filter(
-                **{name: tensordict.get(key) for name, key in self.filter_in_keys.items()}
-            )
+            outputs = self.safety_filter(**inputs)
         for key, value in zip(self.filter_out_keys, outputs, strict=True):
             tensordict.set(key, value)
         return tensordict.set(self.applied_key, tensordict.get(self.action_key))
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        for key in self.recorded_keys:
-            next_tensordict.set(key, tensordict.get(key))
-        return next_tensordict
+        return next_tensordict.update(tensordict.select(*self.recorded_keys))
 
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase

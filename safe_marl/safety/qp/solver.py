@@ -290,8 +290,9 @@ def solve_prepared(
     chunk_size: int = 1 << 20,
 ) -> QPSolution:
     """Solve :func:`prepare_instances`' output of ``k_lin`` linear rows: the pass over the whole
-    batch (:func:`batch_pass`, compiled with ``compile``), then :func:`finish`. The shield calls
-    this after building its rows and the prepared instances in one compiled graph."""
+    batch (:func:`batch_pass`, compiled with ``compile``), then :func:`finish`. (The shield
+    runs the same steps with its rows built in the pass's graph and the bounding in that of
+    its outputs.)"""
     d = len(prepared[0])
     bound = "box" if prepared[1].shape[1] > k_lin else "norm"
     solve = compiled(batch_pass) if compile else batch_pass
@@ -314,18 +315,37 @@ def finish(
     degenerate: Tensor | None = None,
 ) -> QPSolution:
     """The :class:`QPSolution` of a pass (:func:`batch_pass`'s ``fields``) over ``prepared``
-    instances (:func:`prepare_instances`) of ``k_lin`` linear rows (the box's follow), with the
-    instances it flagged solved again (``relax_weight`` as in :func:`solve_components`,
-    :func:`_repaired`): a few, a count new at every call, so eager, or ``compile``d for buckets
-    of :data:`_REPAIR_BUCKET` (padded; eager, these are ~300 small operations).
-
-    Every returned action is finite and within the bound (``||u|| <= a_max``, or the box): an
-    answer the search put outside it is scaled back (radially) and flagged infeasible if that
-    breaks a row; ``degenerate`` instances (:func:`degenerate_instances`) are flagged with
-    action 0."""
+    instances (:func:`prepare_instances`) of ``k_lin`` linear rows (the box's follow): the
+    instances :func:`to_repair` flags solved again (:func:`repaired`), then every action
+    brought within the bound (:func:`bounded`)."""
     *solution, repair = fields
-    flags = compiled(_to_repair) if compile else _to_repair
-    fix = flags(solution[0], repair, prepared, k_lin, degenerate).nonzero().squeeze(-1)
+    flags = compiled(to_repair) if compile else to_repair
+    fix = flags(solution[0], repair, prepared, k_lin, degenerate)
+    solution = repaired(solution, prepared, fix, k_lin, relax_weight, chunk_size, compile)
+    action, infeasible, active_rows, norm_active, relaxation = solution
+    action, flagged = (compiled(bounded) if compile else bounded)(
+        action, prepared, k_lin, degenerate
+    )
+    return QPSolution(
+        action, infeasible.bool() | flagged, active_rows, norm_active.bool(), relaxation
+    )
+
+
+def repaired(
+    solution: Sequence[Tensor],
+    prepared: Sequence[Tensor],
+    fix: Tensor,
+    k_lin: int,
+    relax_weight: Tensor | None = None,
+    chunk_size: int = 1 << 20,
+    compile: bool = False,
+) -> list[Tensor]:
+    """``solution`` (:class:`QPSolution`'s fields of a pass) with the instances flagged in
+    ``fix`` ``[N]`` solved again (``relax_weight`` as in :func:`solve_components`,
+    :func:`_repaired`): a few, a count new at every call, so eager, or ``compile``d for buckets
+    of :data:`_REPAIR_BUCKET` (padded; eager, these are ~300 small operations)."""
+    solution = list(solution)
+    fix = fix.nonzero().squeeze(-1)
     if len(fix):
         bucket = _REPAIR_BUCKET if compile else len(fix)
         pad = -len(fix) % bucket
@@ -348,16 +368,10 @@ def finish(
                     k_lin,
                     chunk_size,
                 )
-    action, infeasible, active_rows, norm_active, relaxation = solution
-    action, flagged = (compiled(_bounded) if compile else _bounded)(
-        action, prepared, k_lin, degenerate
-    )
-    return QPSolution(
-        action, infeasible.bool() | flagged, active_rows, norm_active.bool(), relaxation
-    )
+    return solution
 
 
-def _to_repair(
+def to_repair(
     action: Tensor,
     repair: Tensor,
     prepared: Sequence[Tensor],
@@ -384,11 +398,16 @@ def _outside_bound(action: Tensor, prepared: Sequence[Tensor], k_lin: int) -> Te
     return out | ~torch.isfinite(x).all(-1)
 
 
-def _bounded(
+def bounded(
     action: Tensor, prepared: Sequence[Tensor], k_lin: int, degenerate: Tensor | None
 ) -> tuple[Tensor, Tensor]:
     """``action`` ``[N, d]`` brought within the bound (the ball radially, a box's rows by
-    clamping) and made finite, and which instances that changed beyond the tolerance."""
+    clamping) and made finite, and which instances that changed beyond the tolerance.
+
+    Every returned action is finite and within the bound (``||u|| <= a_max``, or the box): an
+    answer the search put outside it is scaled back (radially) and flagged infeasible if that
+    breaks a row; ``degenerate`` instances (:func:`degenerate_instances`) are flagged with
+    action 0."""
     u_c, A_c, b_c, r_c = prepared
     radius = r_c.unsqueeze(-1)
     finite = torch.isfinite(action).all(-1, keepdim=True)
