@@ -205,7 +205,6 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     )
     replay = TensorDictReplayBuffer(
         storage=LazyTensorStorage(cfg.algorithm.buffer_size, device=cfg.device),
-        batch_size=cfg.algorithm.batch_size,
     )
     logger = make_logger(cfg, run_dir)
     keys = _replay_keys(cfg)

@@ -27,7 +27,7 @@ def _positive(x: float) -> bool:
 def test_json_is_the_printed_result(quick) -> None:
     result, written = quick
     assert written["quick"] is True and "torch" in written["hardware"]
-    assert set(written) >= {"shield", "env", "scaling", "training"}
+    assert set(written) >= {"shield", "env", "scaling", "update", "collection", "training"}
     assert written["part_hardware"] == dict.fromkeys(bench.TABLES, written["hardware"])
     assert written["shield"] == json.loads(json.dumps(result["shield"], default=str))
 
@@ -90,3 +90,21 @@ def test_training_rows(quick) -> None:
         assert r["collection"] + r["optimisation"] + r["replay buffer"] <= 1.05
     assert rows["patrol_cbf"]["shield (in collection)"] > 0
     assert rows["patrol_maddpg"]["shield (in collection)"] == 0
+
+
+def test_update_rows(quick) -> None:
+    rows = {r["update"]: r for r in quick[1]["update"]}
+    assert rows["plain PyTorch"]["vs_plain"] == 1
+    assert {"project, networks=batched", "project, compile=True"} <= set(rows)
+    for r in rows.values():
+        assert _positive(r["updates_per_s"])
+        assert math.isclose(r["ms"] * r["updates_per_s"], 1e3, rel_tol=1e-9)
+
+
+def test_collection_rows(quick) -> None:
+    rows = quick[1]["collection"]
+    assert [r["envs"] for r in rows] == [50, 1024]
+    for r in rows:
+        assert _positive(r["unshielded_frames_per_s"]) and _positive(r["shielded_frames_per_s"])
+        ratio = r["shielded_frames_per_s"] / r["unshielded_frames_per_s"]
+        assert math.isclose(r["shielded_vs_unshielded"], ratio, rel_tol=1e-9)

@@ -21,7 +21,12 @@ def composed(*overrides: str) -> Config:
 
 @pytest.mark.parametrize("experiment", sorted(p.stem for p in (CONF / "experiment").glob("*.yaml")))
 def test_every_experiment_composes_and_builds(experiment):
-    cfg = composed(f"+experiment={experiment}", "shield.differentiable=false")
+    cfg = composed(
+        f"+experiment={experiment}",
+        "shield.differentiable=false",
+        "shield.compile=false",  # building is what this tests; compiling takes a minute
+        "algorithm.compile=false",
+    )
     env = make_env(cfg.env, cfg.shield, 2, cfg.seed)
     safety = make_differentiable_shield(cfg.env, cfg.shield) if cfg.shield.enabled else None
     algo = make_maddpg(env, cfg.algorithm, safety)
@@ -31,11 +36,15 @@ def test_every_experiment_composes_and_builds(experiment):
 
 def test_the_yaml_groups_hold_no_second_copy_of_the_defaults():
     """The dataclasses are the one source of every default; the shield's links to the env's
-    settings are the only values the YAML sets."""
+    settings and training's compile switches are the only values the YAML sets."""
     cfg, default = composed(), Config()
     linked = {"sensing_radius": cfg.env.sensing_radius}
     assert cfg.shield.barrier == dataclasses.replace(default.shield.barrier, **linked)
-    assert dataclasses.replace(cfg, shield=default.shield) == default
+    assert cfg.shield == dataclasses.replace(
+        default.shield, barrier=cfg.shield.barrier, compile=True
+    )
+    assert cfg.algorithm == dataclasses.replace(default.algorithm, compile=True)
+    assert dataclasses.replace(cfg, shield=default.shield, algorithm=default.algorithm) == default
 
 
 @pytest.mark.parametrize(

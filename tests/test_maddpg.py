@@ -67,7 +67,7 @@ def test_the_value_loss_does_not_train_the_actor(env_and_data, networks):
 def test_learn_takes_one_optimiser_step_per_update_and_moves_the_targets(env_and_data):
     env, data = env_and_data
     algo = make_maddpg(env, MADDPGConfig(batch_size=32))
-    replay = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=32)
+    replay = TensorDictReplayBuffer(storage=LazyTensorStorage(len(data)))
     replay.extend(data)
     targets = algo.loss.target_value_network_params.clone()
     algo.learn(replay, updates=3, batch_size=32)
@@ -83,6 +83,9 @@ def test_the_compiled_update_follows_the_eager_one(env_and_data):
     g = torch.Generator().manual_seed(0)
     batches = [data[torch.randint(len(data), (64,), generator=g)] for _ in range(20)]
     params = {}
+    torch.manual_seed(1)  # another compiled MADDPG first: its compiled update is not this one's
+    other = make_maddpg(env, dataclasses.replace(MADDPGConfig(), compile=True))
+    other.update(batches[0].clone())
     for compile in (False, True):
         torch.manual_seed(0)
         algo = make_maddpg(env, dataclasses.replace(MADDPGConfig(), compile=compile))

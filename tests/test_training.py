@@ -74,9 +74,8 @@ def test_train_end_to_end_then_resume(tmp_path, experiment):
 def test_differentiable_shield_with_observed_cooperation(tmp_path):
     out = run(
         tmp_path,
-        "+experiment=patrol_cbf",
+        "+experiment=patrol_cbf_diff",
         *TINY,
-        "shield.differentiable=true",
         "shield.barrier.cooperation=observed",
     )
     assert out.returncode == 0, out.stderr[-3000:]

@@ -5,3 +5,6 @@ defaults:
   - override /shield: cbf_paper   # the paper's barrier; shield=cbf for the exact discrete one
 shield:
   differentiable: true
+  compile: false  # its backward graphs compile for minutes
+algorithm:
+  compile: false  # the update cannot compile through the differentiable shield

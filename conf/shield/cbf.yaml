@@ -7,3 +7,6 @@ barrier:
   margin: ${sampled_data_margin:${.barrier},${env.a_max},${env.dt}}  # 0 for discrete
   sensing_radius: ${env.sensing_radius}
   noncooperative_a_max: ${env.noncooperative_a_max}
+# Training compiles the shield (the library's default is eager): repaid within a default run
+# (docs/performance.md).
+compile: true

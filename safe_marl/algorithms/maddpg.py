@@ -123,6 +123,31 @@ class MADDPG:
         return losses
 
 
+#: the guards a compiled update keeps: which objects and closures it runs on, its tensors'
+#: layouts and the global state; the Python values it reads (lr, tau, clip norm) are fixed for a
+#: MADDPG's life, and the thousands of guards on them cost about a tenth of an update
+_KEPT_GUARDS = frozenset(
+    {
+        "ID_MATCH",
+        "CLOSURE_MATCH",
+        "WEAKREF_ALIVE",
+        "TENSOR_MATCH",
+        "DUPLICATE_INPUT",
+        "SHAPE_ENV",
+        "GRAD_MODE",
+        "GLOBAL_STATE",
+        "DEFAULT_DEVICE",
+        "TORCH_FUNCTION_STATE",
+        "DETERMINISTIC_ALGORITHMS",
+        "AUTOGRAD_SAVED_TENSORS_HOOKS",
+    }
+)
+
+
+def _identity_and_tensor_guards(entries: list) -> list[bool]:
+    return [entry.guard_type in _KEPT_GUARDS for entry in entries]
+
+
 def make_update(
     loss: DDPGLoss,
     optimiser: torch.optim.Optimizer,
@@ -244,15 +269,18 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
     # foreach: one kernel per step for all parameters instead of one per parameter
     optimiser = torch.optim.Adam(loss.parameters(), cfg.lr, foreach=True)
     update = make_update(loss, optimiser, target_updater, cfg.max_grad_norm)
+    if cfg.compile and safety_module is not None:
+        raise ValueError(
+            "algorithm.compile=true cannot compile the update through the differentiable "
+            "shield (shield.differentiable=true); set algorithm.compile=false"
+        )
     if cfg.compile:
         update = torch.compile(
             update,
             options={
                 # tanh as 2 / (1 + exp(-2x)) - 1: inductor's CPU tanh is several times slower
                 "cpp.use_decompose_tanh": True,
-                # the update's Python state (lr, tau, clip norm, modules) is fixed for a run:
-                # checking only tensor guards saves their evaluation at every call
-                "guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe,
+                "guard_filter_fn": _identity_and_tensor_guards,
             },
         )
     return MADDPG(policy, explore, loss, target_updater, optimiser, update)

@@ -6,9 +6,11 @@
 
 Parts: ``shield`` (our batched QP next to per-instance ``qpsolvers`` backends and the batched
 ``qpth``), ``env`` (``PatrolEnv`` next to VMAS ``navigation``, with and without ``CBFShield``),
-``scaling`` (shield and env cost per agent as the agent count grows), ``training`` (frames and
-updates per second and a profile of short runs; ``--full-run`` adds the peak memory of a whole
-5,000-episode run). Prints tables and writes ``outputs/bench/bench.json``.
+``scaling`` (shield and env cost per agent as the agent count grows), ``update`` (the MADDPG
+update next to the same update in plain PyTorch), ``collection`` (shielded against unshielded
+collection), ``training`` (frames and updates per second and a profile of short runs;
+``--full-run`` adds whole default runs with their wall time and peak memory). Prints tables and
+writes ``outputs/bench/bench.json``.
 """
 
 from __future__ import annotations
@@ -400,13 +402,8 @@ def _config(overrides: list[str]) -> Config:
 PROFILE_SHARES = {
     "collection": [("collectors/_single.py", "rollout")],
     "shield (in collection)": [("safe_marl/safety/shield.py", "_inv_call")],
-    "optimisation": [
-        ("objectives/ddpg.py", "forward"),
-        ("autograd/graph.py", "_engine_run_backward"),
-        ("optim/adam.py", "step"),
-        ("nn/utils/clip_grad.py", "clip_grad_norm_"),
-        ("objectives/utils.py", "step"),
-    ],
+    # the gradient steps (DDPGLoss, backward, Adam, clipping, target update), compiled or not
+    "optimisation": [("safe_marl/algorithms/maddpg.py", "update")],
     "replay buffer": [
         ("replay_buffers/tensordict.py", "extend"),
         ("replay_buffers/tensordict.py", "sample"),
@@ -430,7 +427,8 @@ def _cumulative(stats: pstats.Stats, spec: list[tuple[str, str]]) -> float:
 
 def bench_training(experiments: list[str], episodes: int, full_run: bool) -> list[dict]:
     """Frames and gradient updates per second of short runs, and a cProfile of where the wall
-    time goes; with ``full_run`` the peak resident memory of a whole default run."""
+    time goes; with ``full_run`` the wall time and peak resident memory of whole default runs
+    (and of the swarm's)."""
     from safe_marl.training import train
 
     out = []
@@ -463,7 +461,7 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
             row[share] = _cumulative(stats, spec) / wall
         out.append(row)
     if full_run:
-        for experiment in experiments:
+        for experiment in [*experiments, "swarm_cbf"]:
             with tempfile.TemporaryDirectory() as tmp:
                 start = time.perf_counter()
                 child = subprocess.Popen(
@@ -481,11 +479,13 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
                 wall = time.perf_counter() - start
             if status:
                 raise RuntimeError(f"train.py +experiment={experiment} failed ({status})")
+            episodes = _config([f"+experiment={experiment}"]).train.episodes
             out.append(
                 dict(
                     experiment=experiment,
-                    episodes=5000,
+                    episodes=episodes,
                     wall_s=wall,
+                    s_per_episode=wall / episodes,
                     peak_rss_mb=usage.ru_maxrss / 1024,
                 )
             )
@@ -529,9 +529,7 @@ def bench_update(calls: int) -> list[dict]:
         ("agents", "action"),
         *(("next", "agents", k) for k in ("observation", "reward", "done", "terminated")),
     ]
-    replay = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(len(batch)), batch_size=cfg.batch_size
-    )
+    replay = TensorDictReplayBuffer(storage=LazyTensorStorage(len(batch)))
     replay.extend(batch.select(*keys))
     n_agents, act_dim = env.full_action_spec_unbatched["agents", "action"].shape
     plain = PlainMADDPG(
@@ -689,8 +687,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--full-run",
         action="store_true",
-        help="training: also one whole 5,000-episode run per experiment "
-        "(peak memory; ~7 and ~3 minutes)",
+        help="training: also one whole default run of patrol_cbf, patrol_maddpg and swarm_cbf "
+        "(wall time and peak memory; a few minutes each)",
     )
     parser.add_argument(
         "--merge", action="store_true", help="keep the other parts of an existing --out file"
