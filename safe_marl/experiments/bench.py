@@ -568,14 +568,15 @@ def bench_update(calls: int) -> list[dict]:
 
 def bench_collection(sizes: list[int], batches: int) -> list[dict]:
     """Training frames per second of TorchRL's ``Collector`` with the exploring MADDPG policy,
-    ``+experiment=patrol_cbf``'s shield against none, collected in turn; ``sizes`` are env
-    counts (50: the training batch), each batch one episode of every env."""
+    ``+experiment=patrol_cbf``'s shield (compiled, as training runs it, and eager) against none,
+    collected in turn; ``sizes`` are env counts (50: the training batch), each batch one
+    episode of every env."""
     from torchrl.collectors import Collector
 
     rows = []
     for num_envs in sizes:
         collectors = {}
-        for experiment in ("patrol_maddpg", "patrol_cbf", "patrol_cbf shield.compile=true"):
+        for experiment in ("patrol_maddpg", "patrol_cbf", "patrol_cbf shield.compile=false"):
             cfg = _config([f"+experiment={experiment.split()[0]}", *experiment.split()[1:]])
             env = make_env(cfg.env, cfg.shield, num_envs, 0)
             frames = num_envs * cfg.env.max_steps
@@ -599,8 +600,8 @@ def bench_collection(sizes: list[int], batches: int) -> list[dict]:
                 unshielded_frames_per_s=frames / medians["patrol_maddpg"],
                 shielded_frames_per_s=frames / medians["patrol_cbf"],
                 shielded_vs_unshielded=medians["patrol_maddpg"] / medians["patrol_cbf"],
-                compiled_vs_unshielded=medians["patrol_maddpg"]
-                / medians["patrol_cbf shield.compile=true"],
+                eager_shield_vs_unshielded=medians["patrol_maddpg"]
+                / medians["patrol_cbf shield.compile=false"],
             )
         )
     return rows
