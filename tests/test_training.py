@@ -95,10 +95,12 @@ def test_swarm_of_16_agents_is_shielded(tmp_path):
 
 
 @pytest.mark.slow
-def test_same_seed_same_metrics(tmp_path):
+@pytest.mark.parametrize("compile", ["true", "false"])
+def test_same_seed_same_metrics(tmp_path, compile):
     a, b = tmp_path / "a", tmp_path / "b"
+    switches = [f"algorithm.compile={compile}", f"shield.compile={compile}"]
     for d in (a, b):
-        out = run(d, "+experiment=patrol_cbf", *TINY, "seed=3")
+        out = run(d, "+experiment=patrol_cbf", *TINY, "seed=3", *switches)
         assert out.returncode == 0, out.stderr[-3000:]
     assert episodes(a) == episodes(b)
 
