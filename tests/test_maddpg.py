@@ -29,11 +29,12 @@ def env_and_data():
     return env, data.reshape(-1).select(*KEYS)
 
 
+@pytest.mark.parametrize("activation", [nn.Tanh, nn.ReLU])
 @pytest.mark.parametrize("centralised", [False, True])
-def test_batched_mlp_computes_one_linear_stack_per_agent(centralised):
+def test_batched_mlp_computes_one_linear_stack_per_agent(centralised, activation):
     torch.manual_seed(0)
     n, d_in, d_out = 3, 5, 2
-    net = BatchedMLP(n, d_in, d_out, hidden=8, depth=2, centralised=centralised)
+    net = BatchedMLP(n, d_in, d_out, 8, 2, centralised, activation)
     x = torch.randn(4, 7, n, d_in)
     out = net(x)
     assert out.shape == (4, 7, n, d_out)
@@ -42,7 +43,7 @@ def test_batched_mlp_computes_one_linear_stack_per_agent(centralised):
         for k, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
             linear = nn.Linear(*w.shape[1:])
             linear.weight.data, linear.bias.data = w[i].T, b[i, 0]
-            layers += [linear] + ([nn.Tanh()] if k < len(net.weights) - 1 else [])
+            layers += [linear] + ([activation()] if k < len(net.weights) - 1 else [])
         agent_in = x.flatten(-2) if centralised else x[..., i, :]
         torch.testing.assert_close(out[..., i, :], nn.Sequential(*layers)(agent_in))
 

@@ -1,6 +1,8 @@
 """MADDPG (and independent DDPG) from TorchRL parts, as in TorchRL's
-``sota-implementations/multiagent/maddpg_iddpg.py``: decentralised ``MultiAgentMLP`` actors,
-a centralised ``MultiAgentMLP`` critic, ``DDPGLoss`` with target networks and TD(0).
+``sota-implementations/multiagent/maddpg_iddpg.py``: decentralised per-agent actors, a
+centralised critic per agent, ``DDPGLoss`` with TD(0) on a target actor and critic (MADDPG's
+target policies; without the target actor the critic's loss would train the actor through the
+TD target).
 """
 
 from __future__ import annotations
