@@ -312,19 +312,25 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
         lines.append(f"| {name} | " + " | ".join(fmt.format(t[key]) for t in table.values()) + " |")
     lines += [
         "",
-        "| algorithm | check-ins per episode: first 10% → last 10% (all) | reward "
-        "stabilises at episode | final reward level |",
-        "|---|---|---|---|",
+        "| algorithm | Patrolman II check-ins per episode: first 10% → last 10% (all) | "
+        "Patrolman I waypoints per episode, last 10% | reward stabilises at episode | "
+        "final reward level |",
+        "|---|---|---|---|---|",
     ]
     for label, c in curves.items():
-        checkins = [r.columns["checkins"] for r in runs if r.label == label]
+        own = [r for r in runs if r.label == label]
+        checkins = [r.columns["checkins"] for r in own]
         tenth = [max(1, len(x) // 10) for x in checkins]
         first = np.concatenate([x[:t] for x, t in zip(checkins, tenth, strict=True)])
         last = np.concatenate([x[-t:] for x, t in zip(checkins, tenth, strict=True)])
+        waypoints = ""  # an episodes.csv without the column gets an empty cell
+        if all("waypoints" in r.columns for r in own):
+            late = [r.columns["waypoints"][-t:] for r, t in zip(own, tenth, strict=True)]
+            waypoints = f"{np.concatenate(late).mean():.3f}"
         level = c["smooth"][-max(1, len(c["smooth"]) // 10) :].mean()
         lines.append(
             f"| {label} | {first.mean():.3f} → {last.mean():.3f} "
-            f"({np.concatenate(checkins).mean():.3f}) | "
+            f"({np.concatenate(checkins).mean():.3f}) | {waypoints} | "
             f"{stabilisation_episode(c['smooth'])} | {level:,.0f} |"
         )
     lines += shield_off_table(runs)
