@@ -58,7 +58,7 @@ class MADDPGConfig:
     centralised_critic: bool = True  # false: independent DDPG
     share_parameters: bool = False  # one parameter set per agent (MADDPG)
     #: ``batched``: :class:`~safe_marl.algorithms.networks.BatchedMLP`; ``multiagent_mlp``:
-    #: TorchRL's ``MultiAgentMLP`` (same networks, vmapped; the one that shares parameters)
+    #: TorchRL's ``MultiAgentMLP`` (the same networks, vmapped; used with share_parameters)
     networks: Networks = Networks.batched
     #: run the update through torch.compile (compiles for ~15 s, then ~1.6x the eager rate)
     compile: bool = False
