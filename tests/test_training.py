@@ -117,3 +117,19 @@ def test_episode_stats_report_the_paper_reward_and_the_shaped_one_apart():
     torch.testing.assert_close(stats["training_reward"], agents["reward"].sum((1, 2, 3)))
     torch.testing.assert_close(stats["reward_agent1"], agents["task_reward"][:, :, 1, 0].sum(1))
     assert (stats["total_reward"] != stats["training_reward"]).all()
+
+
+def test_episode_stats_count_check_ins_and_waypoints_per_role():
+    from safe_marl.envs import PatrolConfig, PatrolEnv
+    from safe_marl.metrics import episode_stats
+
+    # three agents, agent 1 checks in: the rollout's last targets_reached is what counts
+    env = PatrolEnv(num_envs=2, config=PatrolConfig(n_agents=3, checkin_agents=[1]), max_steps=5)
+    td = env.rollout(5, break_when_any_done=False)
+    reached = torch.zeros(2, 5, 3, 1, dtype=torch.long)
+    reached[0, -1, :, 0] = torch.tensor([2, 3, 4])  # env 0: waypoints 2 and 4, check-ins 3
+    reached[1, 2, :, 0] = torch.tensor([9, 9, 9])  # env 1: only the last step counts
+    td["next", "agents", "targets_reached"] = reached
+    stats = episode_stats(td, [1])
+    assert stats["checkins"].tolist() == [3, 0]
+    assert stats["waypoints"].tolist() == [3.0, 0.0]  # per waypoint agent: (2 + 4) / 2
