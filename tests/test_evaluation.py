@@ -21,6 +21,8 @@ TINY = [
     "algorithm.updates_per_batch=1",
     "algorithm.buffer_size=500",
     "env.max_steps=12",
+    "algorithm.compile=false",  # compiling is tested on its own (tests/test_maddpg.py)
+    "shield.compile=false",
 ]
 
 

@@ -13,6 +13,8 @@ TINY = [
     "algorithm.batch_size=16",
     "algorithm.updates_per_batch=1",
     "algorithm.buffer_size=500",
+    "algorithm.compile=false",  # compiling is tested on its own (tests/test_maddpg.py)
+    "shield.compile=false",
 ]
 
 

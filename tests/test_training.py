@@ -19,6 +19,8 @@ TINY = [
     "algorithm.updates_per_batch=2",
     "algorithm.buffer_size=5000",
 ]
+#: compiling is tested on its own (test_same_seed_same_metrics, tests/test_maddpg.py)
+EAGER = ["algorithm.compile=false", "shield.compile=false"]
 
 
 def run(run_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
@@ -39,7 +41,7 @@ def episodes(run_dir: Path) -> list[dict]:
 @pytest.mark.slow
 @pytest.mark.parametrize("experiment", ["patrol_cbf", "patrol_maddpg"])
 def test_train_end_to_end_then_resume(tmp_path, experiment):
-    out = run(tmp_path, f"+experiment={experiment}", *TINY)
+    out = run(tmp_path, f"+experiment={experiment}", *TINY, *EAGER)
     assert out.returncode == 0, out.stderr[-3000:]
     rows = episodes(tmp_path)
     assert [int(r["episode"]) for r in rows] == list(range(6))
@@ -56,12 +58,13 @@ def test_train_end_to_end_then_resume(tmp_path, experiment):
     with open(tmp_path / "episodes.csv", "a", newline="") as f:
         csv.DictWriter(f, fieldnames=list(rows[0])).writerow({**rows[-1], "episode": 6})
     other = "patrol_maddpg" if experiment == "patrol_cbf" else "patrol_cbf"
-    refused = run(tmp_path / "refused", f"+experiment={other}", *TINY, f"resume={tmp_path}")
+    refused = run(tmp_path / "refused", f"+experiment={other}", *TINY, *EAGER, f"resume={tmp_path}")
     assert refused.returncode != 0 and "resume=" in refused.stderr
     resumed = run(
         tmp_path / "resume_hydra",
         f"+experiment={experiment}",
         *TINY,
+        *EAGER,
         "train.episodes=9",
         f"resume={tmp_path}",
     )
@@ -84,7 +87,7 @@ def test_differentiable_shield_with_observed_cooperation(tmp_path):
 
 @pytest.mark.slow
 def test_swarm_of_16_agents_is_shielded(tmp_path):
-    out = run(tmp_path, "+experiment=swarm_cbf", "env.n_agents=16", *TINY)
+    out = run(tmp_path, "+experiment=swarm_cbf", "env.n_agents=16", *TINY, *EAGER)
     assert out.returncode == 0, out.stderr[-3000:]
     rows = episodes(tmp_path)
     assert sorted(k for k in rows[0] if k.startswith("reward_agent")) == sorted(
