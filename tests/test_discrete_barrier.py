@@ -152,3 +152,79 @@ def test_shielded_pair_stays_apart_from_any_invariant_state(x, nominal, decay):
     assert not infeasible.any()
     p1 = p + v * dt + safe * dt**2 / 2
     assert (p1[0, 0] - p1[0, 1]).norm() - 2 * r > d_s
+
+
+def test_braking_normal_finds_the_largest_margin():
+    """The searched normal's margin is at least the centre line's and, wherever some normal has
+    room (margin > 0), within 1e-6 of a brute-force search over 4,001 angles."""
+    import math
+
+    from safe_marl.components import dot, norm
+    from safe_marl.safety.barriers import braking_normal
+
+    gen = torch.Generator().manual_seed(0)
+    dp, va, vb = (torch.randn(2, 50_000, generator=gen, dtype=torch.float64) for _ in range(3))
+    dp, va, vb = 0.5 * dp, 1.5 * va, 1.5 * vb
+
+    def margin(w):
+        excursions = dot(w, va).clamp(max=0) ** 2 + dot(w, vb).clamp(min=0) ** 2
+        return dot(w, dp) - excursions / (2 * BETA)
+
+    found = margin(braking_normal(dp, va, vb, BETA))
+    u = dp / norm(dp)
+    perp = torch.stack([-u[1], u[0]])
+    brute = torch.stack(
+        [
+            margin(t.cos() * u + t.sin() * perp)
+            for t in torch.linspace(-math.pi / 2, math.pi / 2, 4001, dtype=torch.float64)
+        ]
+    ).amax(0)
+    assert (found >= margin(u) - 1e-12).all()
+    room = brute > 0
+    assert (found[room] >= brute[room] - 1e-6).all()
+    # both agents of a pair find the same line
+    assert torch.equal(braking_normal(-dp, vb, va, BETA), -braking_normal(dp, va, vb, BETA))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(
+    x=st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4),
+    nominal=st.lists(st.floats(-3.0, 3.0), min_size=2, max_size=2),
+    decay=st.sampled_from([1.0, 0.3, 0.01]),
+)
+def test_an_agent_passing_an_obstacle_keeps_its_invariant_as_the_normal_turns(x, nominal, decay):
+    """An agent anywhere in the braking invariant of a disc obstacle (some normal has room),
+    any nominal action: the shielded step is feasible, the exact next state is beyond d_s and
+    still in the invariant (the largest margin over normals cannot shrink below the one the row
+    kept). Along the rotating centre line the invariant can be lost."""
+    from safe_marl.components import dot, norm
+    from safe_marl.safety import CBFSafetyFilter
+    from safe_marl.safety.barriers import braking_normal
+
+    dt, r, radius, d_s = 0.1, 0.05, 0.15, 0.075
+    D = r + radius + d_s
+    p = torch.tensor(x[:2], dtype=torch.float64).view(1, 1, 2)
+    v = torch.tensor(x[2:], dtype=torch.float64).view(1, 1, 2)
+    obstacle, obstacle_radius = torch.zeros(1, 1, 2, dtype=torch.float64), torch.full(
+        (1, 1), radius, dtype=torch.float64
+    )
+
+    def room(p, v):  # phi along the best normal
+        dp, vel = p.view(2, 1), v.view(2, 1)
+        w = braking_normal(dp, vel, None, BETA)
+        rate = dot(w, vel).clamp(max=0)
+        return float(dot(w, dp) - D - BETA * dt**2 / 2 - rate**2 / (2 * BETA))
+
+    assume(norm(p.view(2, 1)).item() > D and room(p, v) >= 0)
+    shield = CBFSafetyFilter(r, 1.0, BarrierConfig(gamma=decay, dt=dt))
+    safe, _, _, infeasible, _, _ = shield(
+        torch.tensor(nominal, dtype=torch.float64).view(1, 1, 2),
+        p,
+        v,
+        obstacle_position=obstacle,
+        obstacle_radius=obstacle_radius,
+    )
+    assert not infeasible.any()
+    p1, v1 = p + v * dt + safe * dt**2 / 2, v + safe * dt
+    assert p1.norm() - r - radius > d_s
+    assert room(p1, v1) >= -1e-9

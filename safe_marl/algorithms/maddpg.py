@@ -75,6 +75,9 @@ class MADDPGConfig:
     #: rewards are multiplied by this before the loss: the patrol task pays ~200 per agent-step,
     #: and TD targets of ~4,000 under a gradient clip of 0.5 barely move the networks
     reward_scale: float = 0.01
+    #: the actor loss adds this times the mean squared pre-tanh output (openai/maddpg's
+    #: ``p_reg``, 1e-3): without it the actor saturates its tanh and stops learning there
+    param_penalty: float = 0.0
     sigma_init: float = 0.9  # TorchRL MADDPG example: annealed Gaussian noise
     sigma_end: float = 0.1
     anneal_frames: int = 200_000
@@ -83,6 +86,8 @@ class MADDPGConfig:
         require_finite(self)
         self.networks = choice(Networks, self.networks, "algorithm.networks")
         self.activation = choice(Activation, self.activation, "algorithm.activation")
+        if not self.param_penalty >= 0:
+            raise ValueError(f"algorithm.param_penalty must be >= 0, got {self.param_penalty}")
         for name in ("lr", "gamma", "tau", "max_grad_norm", "sigma_init", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"algorithm.{name} must be > 0, got {getattr(self, name)}")
@@ -155,14 +160,21 @@ def make_update(
     optimiser: torch.optim.Optimizer,
     target_updater: SoftUpdate,
     max_grad_norm: float,
+    actor_params: TensorDictModule,
+    param_penalty: float = 0.0,
 ) -> Callable[[TensorDictBase], TensorDictBase]:
-    """One gradient step of actor and critic (one backward through both losses, clipped
+    """One gradient step of actor and critic (one backward through both losses and
+    ``param_penalty`` times the mean squared pre-tanh output of ``actor_params``, clipped
     jointly), the optimiser step and the soft target update."""
     parameters = list(loss.parameters())
 
     def update(batch: TensorDictBase) -> TensorDictBase:
         losses = loss(batch)
-        (losses["loss_actor"] + losses["loss_value"]).backward()
+        total = losses["loss_actor"] + losses["loss_value"]
+        if param_penalty:
+            param = actor_params(batch.select(*actor_params.in_keys)).get(actor_params.out_keys[0])
+            total = total + param_penalty * param.pow(2).mean()
+        total.backward()
         torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
         optimiser.step()
         optimiser.zero_grad()
@@ -220,8 +232,11 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
     device = env.device
 
     actor_net = _network(cfg, n_agents, obs_dim, act_dim, False, device)
+    actor_params = TensorDictModule(
+        actor_net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "param")]
+    )
     policy = ProbabilisticActor(
-        TensorDictModule(actor_net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "param")]),
+        actor_params,
         spec=action_spec,
         in_keys=[(GROUP, "param")],
         out_keys=[(GROUP, "action")],
@@ -270,7 +285,9 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
     target_updater = SoftUpdate(loss, tau=cfg.tau)
     # foreach: one kernel per step for all parameters instead of one per parameter
     optimiser = torch.optim.Adam(loss.parameters(), cfg.lr, foreach=True)
-    update = make_update(loss, optimiser, target_updater, cfg.max_grad_norm)
+    update = make_update(
+        loss, optimiser, target_updater, cfg.max_grad_norm, actor_params, cfg.param_penalty
+    )
     if cfg.compile and safety_module is not None:
         raise ValueError(
             "algorithm.compile=true cannot compile the update through the differentiable "

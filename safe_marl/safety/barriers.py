@@ -83,6 +83,97 @@ def braking_bound(
     return torch.where(rest >= 0, -(y + rate) / dt, 2 * (c - gap - rate * dt) / dt**2)
 
 
+#: the braking normal's search (:func:`braking_normal`): a grid of this many intervals over the
+#: half circle facing the entity, then this many halvings of the step around the best angle
+NORMAL_GRID = 16
+NORMAL_HALVINGS = 12
+NORMAL_STARTS = 2
+
+
+def braking_margin(
+    cos: Tensor,
+    sin: Tensor,
+    distance: Tensor,
+    rates: tuple[Tensor, Tensor],
+    other_rates: tuple[Tensor, Tensor],
+    braking: Tensor | float,
+) -> Tensor:
+    """``w.dp - (max(0, -w.v_a)^2 + max(0, w.v_b)^2) / (2 beta)`` for ``w = cos u + sin u_perp``
+    (``u = dp / n``): the pair's gap along the unit normal ``w`` beyond the two stopping
+    excursions toward each other (``v_b = 0`` for a static entity). ``rates`` are ``(u.v_a,
+    u_perp.v_a)``, ``other_rates`` the same of ``v_b``; ``distance`` is ``n``.
+
+    The two excursions are added before they are subtracted, so that both agents of a pair, which
+    see ``-dp`` and swapped velocities of each other, compute the same value bit for bit."""
+    own = (cos * rates[0] + sin * rates[1]).clamp(max=0) ** 2
+    other = (cos * other_rates[0] + sin * other_rates[1]).clamp(min=0) ** 2
+    return cos * distance - (own + other) / (2 * braking)
+
+
+def braking_normal(
+    dp: Tensor, velocity: Tensor, other_velocity: Tensor | None, braking: Tensor | float
+) -> Tensor:
+    """The unit normal ``w`` ``[2, ...]`` along which the pair's braking invariant has the most
+    room (ours): the maximiser of :func:`braking_margin` over the half circle facing away from
+    the entity.
+
+    Why the maximiser (``docs/safety.md``): each row keeps the 1-D braking invariant along its
+    ``w`` over the step, and the next step may use any normal. The largest margin over all
+    normals is at least the margin along the one just used, so it stays >= 0 when the normals
+    rotate: with the centre line ``dp / n`` it need not (an agent passing an obstacle sideways
+    gains approach speed along the rotating centre line), and the centre line also makes an agent
+    that passes an entity brake as if it were heading for it. Found by a grid of
+    :data:`NORMAL_GRID` intervals (``w = dp / n`` included, so the margin is never smaller than
+    the centre line's) and :data:`NORMAL_HALVINGS` halvings around the best angle: the margin is
+    a sum of a cosine and two clipped squared cosines, smooth with at most two local maxima on
+    the half circle. 2-D only (``d != 2``: the centre line).
+
+    Args:
+        dp: ``[d, ...]`` ``p_a - p_b``.
+        velocity: ``[d, ...]`` ``v_a`` (or the relative velocity, with ``other_velocity=None``).
+        other_velocity: ``[d, ...]`` ``v_b``, or ``None`` for a static entity.
+    """
+    n = norm(dp)
+    u = dp / n.clamp_min(1e-12)
+    if len(dp) != 2:
+        return u
+    perp = torch.stack([-u[1], u[0]])
+    zero = torch.zeros_like(n)
+    velocities = [velocity] + ([] if other_velocity is None else [other_velocity])
+    rates = [(dot(u, v), dot(perp, v)) for v in velocities]
+    own, other = rates[0], (zero, zero) if other_velocity is None else rates[1]
+
+    def margin(cos: Tensor, sin: Tensor) -> Tensor:
+        return braking_margin(cos, sin, n, own, other, braking)
+
+    # starts: the best local maxima of the margin on a grid, and the normals perpendicular to
+    # each velocity (facing away from the entity), where the margin has a kink
+    grid = torch.linspace(
+        -math.pi / 2, math.pi / 2, NORMAL_GRID + 1, dtype=n.dtype, device=n.device
+    )
+    grid = grid.view(-1, *[1] * n.dim()).expand(-1, *n.shape)
+    on_grid = margin(grid.cos(), grid.sin())
+    lower = torch.cat([on_grid[:1], on_grid[:-1]])
+    upper = torch.cat([on_grid[1:], on_grid[-1:]])
+    peaks = torch.where((on_grid >= lower) & (on_grid >= upper), on_grid, -math.inf)
+    theta = [grid.gather(0, peaks.topk(NORMAL_STARTS, dim=0).indices)]
+    for along, across in rates:  # v = along u + across perp; its perpendicular: (-across, along)
+        facing = torch.where(across > 0, -1.0, 1.0).to(n.dtype)
+        theta.append(torch.atan2(along * facing, -across * facing).unsqueeze(0))
+    theta = torch.cat(theta)
+    value = margin(theta.cos(), theta.sin())
+    step = math.pi / NORMAL_GRID
+    for _ in range(NORMAL_HALVINGS):
+        step /= 2
+        for candidate in (theta - step, theta + step):
+            candidate_value = margin(candidate.cos(), candidate.sin())
+            better = candidate_value > value
+            theta = torch.where(better, candidate, theta)
+            value = torch.where(better, candidate_value, value)
+    theta = theta.gather(0, value.argmax(0, keepdim=True))[0]
+    return theta.cos() * u + theta.sin() * perp
+
+
 def discrete_pair_barrier(
     dp: Tensor,
     dv: Tensor,
@@ -92,18 +183,18 @@ def discrete_pair_barrier(
     decay: float = 1.0,
     decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """The exact discrete-time row of a pair (ours): :func:`braking_bound` along ``w = dp / n``.
+    """The exact discrete-time row of a pair (ours): :func:`braking_bound` along the
+    :func:`braking_normal` ``w`` of the relative state.
 
     ``w.dp - D`` lower-bounds ``n - D`` at every later time, so keeping the 1-D invariant along
     ``w`` over the step keeps the pair apart. Returns ``(row, rhs, gap, in_domain)`` like
-    :func:`pair_barrier`: ``row = -w``, ``rhs = -alpha*`` on the relative acceleration, and
-    whether ``n - D > DOMAIN_EPS``.
+    :func:`pair_barrier`: ``row = -w``, ``rhs = -alpha*`` on the relative acceleration, the gap
+    along ``w`` and whether ``n - D > DOMAIN_EPS``.
     """
-    n = norm(dp)
-    gap = n - distance
-    w = dp / n.clamp_min(1e-12)
+    w = braking_normal(dp, dv, None, braking)
+    gap = dot(w, dp) - distance
     bound = braking_bound(gap, dot(w, dv), braking, dt, decay, decay_distance)
-    return -w, -bound, gap, gap > DOMAIN_EPS
+    return -w, -bound, gap, norm(dp) - distance > DOMAIN_EPS
 
 
 def discrete_shared_barrier(
@@ -118,8 +209,9 @@ def discrete_shared_barrier(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The exact discrete-time row of agent ``a`` against a cooperative neighbour ``b`` (ours).
 
-    Each agent of the pair owns a share of the gap ``s = n - D`` along ``w = dp / n`` that it
-    keeps with its own :func:`braking_bound` (braking ``beta`` of its own): its stopping
+    Each agent of the pair owns a share of the gap ``s = w.dp - D`` along the pair's
+    :func:`braking_normal` ``w`` (the same line for both) that it keeps with its own
+    :func:`braking_bound` (braking ``beta`` of its own): its stopping
     excursion toward the other, ``E = max(0, approach speed)^2 / (2 beta)``, plus half of what
     is left, ``rho_a = (s + E_a - E_b) / 2`` (both agents compute the same split from the same
     states; the shares sum to ``s``). An agent moving away counts nothing on it: the neighbour
@@ -130,10 +222,9 @@ def discrete_shared_barrier(
     w = dp / n.clamp_min(1e-12)
     rate, other_rate = dot(w, velocity), -dot(w, other_velocity)  # away from each other
     excursion = (rate.clamp(max=0) ** 2 - other_rate.clamp(max=0) ** 2) / (2 * braking)
-    gap = n - distance
-    share = (gap + excursion) / 2
+    share = (dot(w, dp) - distance + excursion) / 2
     bound = braking_bound(share, rate, braking, dt, decay, decay_distance)
-    return -w, -bound, share, gap > DOMAIN_EPS
+    return -w, -bound, share, norm(dp) - distance > DOMAIN_EPS
 
 
 def discrete_wall_barrier(
