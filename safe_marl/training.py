@@ -20,6 +20,7 @@ from torchrl.record.loggers import Logger, get_logger
 from tqdm import tqdm
 
 from safe_marl.algorithms import make_maddpg
+from safe_marl.algorithms.maddpg import make_multi_step
 from safe_marl.builders import make_differentiable_shield, make_env, shield_state_keys
 from safe_marl.config import Config, ShieldConfig
 from safe_marl.metrics import episode_stats
@@ -50,6 +51,7 @@ def _replay_keys(cfg: Config) -> list[NestedKey]:
     return [
         *state,
         ("agents", "action"),
+        *([("agents", "steps_to_next_obs")] if cfg.algorithm.n_steps > 1 else []),
         *(("next", *key) for key in state),
         *(("next", "agents", k) for k in ("reward", "done", "terminated")),
     ]
@@ -208,6 +210,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     )
     logger = make_logger(cfg, run_dir)
     keys = _replay_keys(cfg)
+    n_step = make_multi_step(cfg.algorithm.gamma, cfg.algorithm.n_steps)
     csv_path = run_dir / EPISODES_CSV
     # a resumed run appends to its table; a fresh run starts one
     csv_file = open(csv_path, "a" if cfg.resume else "w", newline="")  # noqa: SIM115
@@ -233,15 +236,20 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
 
             if cfg.shield.enabled and cfg.shield.learn_from == "safe":
                 batch.set(("agents", "action"), batch.get(("next", "agents", "shield_action")))
-            transitions = batch.reshape(-1).select(*keys)
-            reward_key = ("next", "agents", "reward")
-            reward = transitions.get(reward_key)
             if cfg.shield.enabled and cfg.shield.correction_penalty:
                 correction = batch.get(("next", "agents", "shield_correction"))
-                reward = penalised(
-                    reward, correction.reshape(reward.shape), cfg.shield.correction_penalty
+                reward = batch.get(("next", "agents", "reward"))
+                batch.set(
+                    ("next", "agents", "reward"),
+                    penalised(
+                        reward, correction.reshape(reward.shape), cfg.shield.correction_penalty
+                    ),
                 )
-            transitions.set(reward_key, reward * cfg.algorithm.reward_scale)
+            if cfg.algorithm.n_steps > 1:
+                batch = n_step(batch)
+            transitions = batch.reshape(-1).select(*keys)
+            reward_key = ("next", "agents", "reward")
+            transitions.set(reward_key, transitions.get(reward_key) * cfg.algorithm.reward_scale)
             replay.extend(transitions)
             losses = algo.learn(replay, cfg.algorithm.updates_per_batch, cfg.algorithm.batch_size)
             algo.explore[1].step(batch.numel())

@@ -156,11 +156,11 @@ def test_shielded_pair_stays_apart_from_any_invariant_state(x, nominal, decay):
 
 def test_braking_normal_finds_the_largest_margin():
     """The searched normal's margin is at least the centre line's and, wherever some normal has
-    room (margin > 0), within 1e-6 of a brute-force search over 4,001 angles."""
+    room (margin > 0), within the tie tolerance of a brute-force search over 4,001 angles."""
     import math
 
     from safe_marl.components import dot, norm
-    from safe_marl.safety.barriers import braking_normal
+    from safe_marl.safety.barriers import NORMAL_TIE, braking_normal
 
     gen = torch.Generator().manual_seed(0)
     dp, va, vb = (torch.randn(2, 50_000, generator=gen, dtype=torch.float64) for _ in range(3))
@@ -179,9 +179,9 @@ def test_braking_normal_finds_the_largest_margin():
             for t in torch.linspace(-math.pi / 2, math.pi / 2, 4001, dtype=torch.float64)
         ]
     ).amax(0)
-    assert (found >= margin(u) - 1e-12).all()
+    assert (found >= margin(u) - NORMAL_TIE).all()
     room = brute > 0
-    assert (found[room] >= brute[room] - 1e-6).all()
+    assert (found[room] >= brute[room] - NORMAL_TIE - 1e-9).all()
     # both agents of a pair find the same line
     assert torch.equal(braking_normal(-dp, vb, va, BETA), -braking_normal(dp, va, vb, BETA))
 

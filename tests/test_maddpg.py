@@ -94,3 +94,39 @@ def test_the_compiled_update_follows_the_eager_one(env_and_data):
             algo.update(batch.clone())
         params[compile] = torch.cat([p.detach().flatten() for p in algo.loss.parameters()])
     torch.testing.assert_close(params[True], params[False], rtol=0, atol=1e-5)
+
+
+def test_n_step_targets_sum_each_agents_rewards_and_bootstrap_n_steps_later():
+    """algorithm.n_steps: on a collected [envs, time] batch, each agent's reward becomes the
+    discounted sum of its next n rewards (fewer at the episode's end), its next observation the
+    one n steps later, and the TD target bootstraps with gamma ** steps from there."""
+    from safe_marl.algorithms.maddpg import make_multi_step
+
+    gamma, n = 0.9, 3
+    env = make_env(PatrolConfig(max_steps=6), ShieldConfig(enabled=False), 2, 0)
+    algo = make_maddpg(env, MADDPGConfig(gamma=gamma, n_steps=n))
+    with torch.no_grad():
+        batch = env.rollout(6, algo.explore, break_when_any_done=False)
+    # rewards ~1, as scaled for the loss: float32 then resolves the bootstrap term below
+    batch["next", "agents", "reward"] = batch["next", "agents", "reward"] * 0.01
+    reward = batch["next", "agents", "reward"].clone()  # [envs, time, agents, 1]
+    out = make_multi_step(gamma, n)(batch.clone())
+    for t in range(6):
+        k = min(n, 6 - t)
+        expected = sum(gamma**j * reward[:, t + j] for j in range(k))
+        torch.testing.assert_close(out["next", "agents", "reward"][:, t], expected)
+        torch.testing.assert_close(
+            out["next", "agents", "observation"][:, t],
+            batch["next", "agents", "observation"][:, t + k - 1],
+        )
+        assert (out["agents", "steps_to_next_obs"][:, t] == k).all()
+    # the loss's target is reward + gamma ** k Q'(s_{t+k}, pi'(s_{t+k})): the same Q' whatever k
+    flat = out.reshape(-1).select(*KEYS, ("agents", "steps_to_next_obs"))
+    summed = flat["next", "agents", "reward"]
+    steps = flat["agents", "steps_to_next_obs"]
+    with torch.no_grad():
+        q_next = (algo.loss.value_estimator.value_estimate(flat.clone()) - summed) / gamma**steps
+        flat["agents", "steps_to_next_obs"] = torch.ones_like(steps)
+        q_one = (algo.loss.value_estimator.value_estimate(flat) - summed) / gamma
+    assert (steps > 1).any()
+    torch.testing.assert_close(q_next, q_one)

@@ -16,6 +16,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.data import ReplayBuffer
+from torchrl.data.postprocs import MultiStep
 from torchrl.envs import EnvBase
 from torchrl.modules import (
     AdditiveGaussianModule,
@@ -68,6 +69,9 @@ class MADDPGConfig:
     lr: float = 1e-3  # openai/maddpg: 1e-2 at one update per 100 steps
     gamma: float = 0.95  # openai/maddpg
     tau: float = 0.01  # openai/maddpg soft target update
+    #: TD targets over this many steps (TorchRL's ``MultiStep`` on each collected batch,
+    #: :func:`make_multi_step`); 1 is TD(0)
+    n_steps: int = 1
     batch_size: int = 1024  # openai/maddpg
     buffer_size: int = 1_000_000  # openai/maddpg
     updates_per_batch: int = 50  # gradient steps per collected batch of episodes
@@ -100,6 +104,7 @@ class MADDPGConfig:
             "buffer_size",
             "updates_per_batch",
             "anneal_frames",
+            "n_steps",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"algorithm.{name} must be >= 1, got {getattr(self, name)}")
@@ -128,6 +133,25 @@ class MADDPG:
         for batch in batches.unbind(0):
             losses = self.update(batch)
         return losses
+
+
+def make_multi_step(gamma: float, n_steps: int) -> Callable[[TensorDictBase], TensorDictBase]:
+    """n-step returns on a collected ``[envs, time]`` batch (TorchRL's ``MultiStep``): each
+    transition's reward becomes the discounted sum of the next ``n_steps`` rewards of its agent,
+    its next observation the one ``n_steps`` later (fewer at an episode's end), with
+    ``(GROUP, "steps_to_next_obs")`` for the value estimator's ``gamma ** steps``."""
+    multi_step = MultiStep(gamma, n_steps)
+    multi_step.reward_keys = [(GROUP, "reward")]
+    done_keys = ("done", "terminated", "truncated")
+    multi_step.done_keys = [*done_keys, *((GROUP, key) for key in done_keys)]
+
+    def n_step(batch: TensorDictBase) -> TensorDictBase:
+        out = multi_step(batch)
+        steps = out.get("steps_to_next_obs")
+        reward = out.get(("next", GROUP, "reward"))
+        return out.set((GROUP, "steps_to_next_obs"), steps[..., None, None].expand_as(reward))
+
+    return n_step
 
 
 #: the guards a compiled update keeps: which objects and closures it runs on, its tensors'
@@ -282,6 +306,8 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
         terminated=(GROUP, "terminated"),
     )
     loss.make_value_estimator(ValueEstimators.TD0, gamma=cfg.gamma)
+    # n-step targets discount the bootstrap by gamma ** steps, read per agent like the reward
+    loss.value_estimator.set_keys(steps_to_next_obs=(GROUP, "steps_to_next_obs"))
     target_updater = SoftUpdate(loss, tau=cfg.tau)
     # foreach: one kernel per step for all parameters instead of one per parameter
     optimiser = torch.optim.Adam(loss.parameters(), cfg.lr, foreach=True)

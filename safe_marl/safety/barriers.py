@@ -84,10 +84,12 @@ def braking_bound(
 
 
 #: the braking normal's search (:func:`braking_normal`): a grid of this many intervals over the
-#: half circle facing the entity, then this many halvings of the step around the best angle
+#: half circle facing away from the entity; this many of its local maxima refined by bisection
 NORMAL_GRID = 16
-NORMAL_HALVINGS = 12
 NORMAL_STARTS = 2
+NORMAL_BISECTIONS = 20
+#: margins closer than this (a distance) count as equal (far above float32 rounding)
+NORMAL_TIE = 1e-5
 
 
 def braking_margin(
@@ -97,17 +99,22 @@ def braking_margin(
     rates: tuple[Tensor, Tensor],
     other_rates: tuple[Tensor, Tensor],
     braking: Tensor | float,
-) -> Tensor:
-    """``w.dp - (max(0, -w.v_a)^2 + max(0, w.v_b)^2) / (2 beta)`` for ``w = cos u + sin u_perp``
-    (``u = dp / n``): the pair's gap along the unit normal ``w`` beyond the two stopping
-    excursions toward each other (``v_b = 0`` for a static entity). ``rates`` are ``(u.v_a,
-    u_perp.v_a)``, ``other_rates`` the same of ``v_b``; ``distance`` is ``n``.
+) -> tuple[Tensor, Tensor]:
+    """``F = w.dp - (max(0, -w.v_a)^2 + max(0, w.v_b)^2) / (2 beta)`` for ``w = cos u + sin u_perp``
+    (``u = dp / n``, angle ``theta``) and its derivative ``dF/dtheta``: the pair's gap along the
+    unit normal ``w`` beyond the two stopping excursions toward each other (``v_b = 0`` for a
+    static entity). ``rates`` are ``(u.v_a, u_perp.v_a)``, ``other_rates`` the same of ``v_b``;
+    ``distance`` is ``n``.
 
     The two excursions are added before they are subtracted, so that both agents of a pair, which
     see ``-dp`` and swapped velocities of each other, compute the same value bit for bit."""
-    own = (cos * rates[0] + sin * rates[1]).clamp(max=0) ** 2
-    other = (cos * other_rates[0] + sin * other_rates[1]).clamp(min=0) ** 2
-    return cos * distance - (own + other) / (2 * braking)
+    own = (cos * rates[0] + sin * rates[1]).clamp(max=0)
+    other = (cos * other_rates[0] + sin * other_rates[1]).clamp(min=0)
+    own_turn = cos * rates[1] - sin * rates[0]
+    other_turn = cos * other_rates[1] - sin * other_rates[0]
+    value = cos * distance - (own**2 + other**2) / (2 * braking)
+    slope = -sin * distance - (own * own_turn + other * other_turn) / braking
+    return value, slope
 
 
 def braking_normal(
@@ -122,11 +129,12 @@ def braking_normal(
     normals is at least the margin along the one just used, so it stays >= 0 when the normals
     rotate: with the centre line ``dp / n`` it need not (an agent passing an obstacle sideways
     gains approach speed along the rotating centre line), and the centre line also makes an agent
-    that passes an entity brake as if it were heading for it. Found by a grid of
-    :data:`NORMAL_GRID` intervals (``w = dp / n`` included, so the margin is never smaller than
-    the centre line's) and :data:`NORMAL_HALVINGS` halvings around the best angle: the margin is
-    a sum of a cosine and two clipped squared cosines, smooth with at most two local maxima on
-    the half circle. 2-D only (``d != 2``: the centre line).
+    that passes an entity brake as if it were heading for it. Found from a grid of
+    :data:`NORMAL_GRID` intervals (``w = dp / n`` included): its :data:`NORMAL_STARTS` best local
+    maxima are refined by bisection on the sign of the slope (better conditioned in float32 than
+    comparing values near a flat maximum), and the normals perpendicular to each velocity, where
+    the margin has a kink, are candidates too. The margin is a cosine minus two clipped squared
+    cosines. 2-D only (``d != 2``: the centre line).
 
     Args:
         dp: ``[d, ...]`` ``p_a - p_b``.
@@ -143,34 +151,36 @@ def braking_normal(
     rates = [(dot(u, v), dot(perp, v)) for v in velocities]
     own, other = rates[0], (zero, zero) if other_velocity is None else rates[1]
 
-    def margin(cos: Tensor, sin: Tensor) -> Tensor:
-        return braking_margin(cos, sin, n, own, other, braking)
+    def margin(theta: Tensor) -> tuple[Tensor, Tensor]:
+        return braking_margin(theta.cos(), theta.sin(), n, own, other, braking)
 
-    # starts: the best local maxima of the margin on a grid, and the normals perpendicular to
-    # each velocity (facing away from the entity), where the margin has a kink
+    step = math.pi / NORMAL_GRID
     grid = torch.linspace(
         -math.pi / 2, math.pi / 2, NORMAL_GRID + 1, dtype=n.dtype, device=n.device
     )
     grid = grid.view(-1, *[1] * n.dim()).expand(-1, *n.shape)
-    on_grid = margin(grid.cos(), grid.sin())
+    on_grid = margin(grid)[0]
     lower = torch.cat([on_grid[:1], on_grid[:-1]])
     upper = torch.cat([on_grid[1:], on_grid[-1:]])
     peaks = torch.where((on_grid >= lower) & (on_grid >= upper), on_grid, -math.inf)
-    theta = [grid.gather(0, peaks.topk(NORMAL_STARTS, dim=0).indices)]
+    # a grid maximum brackets a maximum within one step on either side
+    low = grid.gather(0, peaks.topk(NORMAL_STARTS, dim=0).indices) - step
+    high = low + 2 * step
+    for _ in range(NORMAL_BISECTIONS):
+        mid = (low + high) / 2
+        rising = margin(mid)[1] > 0
+        low, high = torch.where(rising, mid, low), torch.where(rising, high, mid)
+    theta = [(low + high) / 2]
     for along, across in rates:  # v = along u + across perp; its perpendicular: (-across, along)
         facing = torch.where(across > 0, -1.0, 1.0).to(n.dtype)
         theta.append(torch.atan2(along * facing, -across * facing).unsqueeze(0))
     theta = torch.cat(theta)
-    value = margin(theta.cos(), theta.sin())
-    step = math.pi / NORMAL_GRID
-    for _ in range(NORMAL_HALVINGS):
-        step /= 2
-        for candidate in (theta - step, theta + step):
-            candidate_value = margin(candidate.cos(), candidate.sin())
-            better = candidate_value > value
-            theta = torch.where(better, candidate, theta)
-            value = torch.where(better, candidate_value, value)
-    theta = theta.gather(0, value.argmax(0, keepdim=True))[0]
+    # of the candidates within NORMAL_TIE of the best, the one nearest the centre line: a
+    # near-tie then resolves the same way whatever the rounding (eager or compiled)
+    value = margin(theta)[0]
+    near_best = value >= value.amax(0, keepdim=True) - NORMAL_TIE
+    choice = torch.where(near_best, -theta.abs(), -math.inf).argmax(0, keepdim=True)
+    theta = theta.gather(0, choice)[0]
     return theta.cos() * u + theta.sin() * perp
 
 
