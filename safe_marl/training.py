@@ -27,6 +27,8 @@ from safe_marl.metrics import episode_stats
 
 CHECKPOINT = "checkpoint.pt"
 EPISODES_CSV = "episodes.csv"
+#: the late training episode (last 10%) with the most check-ins, for the report's Fig. 5
+LATE_EPISODE = "late_episode.pt"
 
 
 def save_atomically(obj: object, path: Path) -> None:
@@ -73,6 +75,30 @@ def _truncate_table(path: Path, episodes: int) -> None:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["episode"])
         writer.writeheader()
         writer.writerows(r for r in rows if int(r["episode"]) < episodes)
+
+
+def _keep_best_late_episode(
+    batch: TensorDictBase, checkins: torch.Tensor, first: int, best: float, path: Path
+) -> float:
+    """Save the batch's episode with the most check-ins if it has at least ``best`` (a later
+    episode wins a tie): its positions ``[T + 1, n, d]``, obstacles, index and check-ins."""
+    i = int(checkins.argmax())
+    if float(checkins[i]) < best:
+        return best
+    episode = batch[i]
+    save_atomically(
+        {
+            "episode": first + i,
+            "checkins": float(checkins[i]),
+            "position": torch.cat(
+                [episode["agents", "position"][:1], episode["next", "agents", "position"]]
+            ).cpu(),
+            "obstacle_position": episode["obstacles", "position"][0].cpu(),
+            "obstacle_radius": episode["obstacles", "radius"][0].cpu(),
+        },
+        path,
+    )
+    return float(checkins[i])
 
 
 def evaluate(
@@ -216,6 +242,10 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     csv_file = open(csv_path, "a" if cfg.resume else "w", newline="")  # noqa: SIM115
     writer = None
     episode, t0 = start_episode, time.perf_counter()
+    late_path = run_dir / LATE_EPISODE
+    best_late = -1.0
+    if cfg.resume and late_path.exists():
+        best_late = torch.load(late_path, weights_only=False)["checkins"]
     bar = tqdm(total=cfg.train.episodes, initial=start_episode, desc="episodes", unit="ep")
     try:
         for batch in collector:
@@ -231,6 +261,10 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                     writer.writeheader()
             writer.writerows(rows)
             csv_file.flush()
+            if episode + take > 0.9 * cfg.train.episodes:
+                best_late = _keep_best_late_episode(
+                    batch, stats["checkins"][:take], episode, best_late, late_path
+                )
             episode += take
             collisions += int(stats["collision"][:take].sum())
 

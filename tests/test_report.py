@@ -168,3 +168,25 @@ def test_the_shield_off_table_reads_each_runs_final_evaluation_without_the_shiel
     # last 10% of 4 episodes = the last one: 3 check-ins, 5 interventions of 20 agent-steps
     assert lines[-1] == "| MADDPG-CBF | 0 | 3.00 | 25.0% | 25% | 12.0 | 0.50 |"
     assert shield_off_table(load_runs(tmp_path / "0")) == lines  # one folder, same table
+
+
+def test_fig5_is_the_saved_late_episode_and_the_report_counts_all_five_check_ins(tmp_path):
+    """The report counts, per label, the last 500 episodes with five check-ins, and Fig. 5
+    names the late training episode a run saved (``late_episode.pt``)."""
+    from safe_marl.training import LATE_EPISODE, _keep_best_late_episode
+
+    make_run(tmp_path / "0", 0, True, [40] * 4, [0] * 4, [5, 2, 6, 4])
+    make_run(tmp_path / "1", 1, True, [40] * 4, [0] * 4, [0, 5, 1, 1])
+    batch = PatrolEnv(num_envs=3, seed=0).rollout(10, break_when_any_done=False)
+    path = tmp_path / "0" / LATE_EPISODE
+    best = _keep_best_late_episode(batch, torch.tensor([1.0, 3.0, 2.0]), 40, -1.0, path)
+    assert best == 3.0 and torch.load(path)["episode"] == 41
+    # a later batch without more check-ins leaves it; one with as many replaces it
+    assert _keep_best_late_episode(batch, torch.tensor([2.0, 1.0, 0.0]), 43, best, path) == 3.0
+    assert torch.load(path)["episode"] == 41
+    _keep_best_late_episode(batch, torch.tensor([0.0, 0.0, 3.0]), 46, best, path)
+    saved = torch.load(path)
+    assert saved["episode"] == 48 and saved["position"].shape == (11, 2, 2)
+    text = write_report(tmp_path, window=2).read_text()
+    assert "checked in at all five points: MADDPG-CBF: 3 of 8." in text
+    assert "Fig. 5: MADDPG-CBF, seed 0: training episode 48, 3 check-ins" in text

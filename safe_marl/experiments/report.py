@@ -4,8 +4,9 @@
 
 Reads every run's ``.hydra/config.yaml``, ``episodes.csv`` and ``final_eval.pt`` and writes
 ``report.md``, ``fig4_reward.png``, ``fig5_trajectories.png``, ``fig6_segment_agents.png`` and
-``fig7_segment_obstacle.png`` into the folder (or ``--out``). Figs. 5-7 show the first
-final-evaluation episode (deterministic policy) of the first MADDPG-CBF run.
+``fig7_segment_obstacle.png`` into the folder (or ``--out``). Fig. 5 shows the first MADDPG-CBF
+run's late training episode with the most check-ins (``late_episode.pt``), Figs. 6-7 segments of
+its first final-evaluation episode (deterministic policy).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import argparse
 import csv
 import json
 import warnings
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -172,9 +174,35 @@ def first_eval_episode(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     )
 
 
-def trajectory_figure(run: Run, path: Path, window: slice | None = None, title: str = "") -> None:
-    """Both patrolmen's paths in the first final-evaluation episode (optionally a segment)."""
-    positions, obstacles, radii = first_eval_episode(run)
+def late_training_episode(run: Run) -> tuple[np.ndarray, np.ndarray, np.ndarray, str] | None:
+    """The run's saved late training episode with the most check-ins (``late_episode.pt``):
+    positions, obstacles, radii and a caption; ``None`` if the run has none."""
+    path = run.folder / "late_episode.pt"
+    if not path.exists():
+        return None
+    saved = torch.load(path, weights_only=False)
+    caption = (
+        f"{run.label}, seed {run.seed}: training episode {saved['episode']:,}, "
+        f"{saved['checkins']:.0f} check-ins"
+    )
+    return (
+        saved["position"].numpy(),
+        saved["obstacle_position"].numpy(),
+        saved["obstacle_radius"].numpy(),
+        caption,
+    )
+
+
+def trajectory_figure(
+    run: Run,
+    path: Path,
+    window: slice | None = None,
+    title: str = "",
+    episode: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> None:
+    """Both patrolmen's paths in ``episode`` (default: the first final-evaluation episode),
+    optionally a segment."""
+    positions, obstacles, radii = episode or first_eval_episode(run)
     p = positions[window] if window is not None else positions
     fig = Figure(figsize=(5, 5))
     ax = fig.subplots()
@@ -241,6 +269,17 @@ def shield_off_table(runs: list[Run]) -> list[str]:
     return lines
 
 
+def all_five_late(runs: list[Run], labels: Iterable[str], last: int = 500) -> str:
+    """Per label: how many of the last ``last`` training episodes of its runs had all five
+    check-ins, e.g. ``MADDPG-CBF: 12 of 2,500``."""
+    parts = []
+    for label in labels:
+        late = [r.columns["checkins"][-last:] for r in runs if r.label == label]
+        hits = sum(int((x >= 5).sum()) for x in late)
+        parts.append(f"{label}: {hits:,} of {sum(map(len, late)):,}")
+    return "; ".join(parts)
+
+
 def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Path:
     """Table I, Figs. 4-7 and the summary of the runs below ``folder`` into ``out`` (default:
     ``folder``); returns the Markdown path."""
@@ -269,7 +308,11 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
     positions, obstacles, _ = first_eval_episode(run)
     pair = np.linalg.norm(positions[:, 0] - positions[:, 1], axis=-1)
     obstacle = np.linalg.norm(positions[:, :, None] - obstacles[None, None], axis=-1).min((1, 2))
-    trajectory_figure(run, out / "fig5_trajectories.png")
+    late = late_training_episode(run)
+    if late is None:
+        trajectory_figure(run, out / "fig5_trajectories.png")
+    else:
+        trajectory_figure(run, out / "fig5_trajectories.png", title=late[3], episode=late[:3])
     trajectory_figure(
         run,
         out / "fig6_segment_agents.png",
@@ -335,6 +378,19 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
         )
     lines += shield_off_table(runs)
     lines += [
+        "",
+        "Episodes of the last 500 of each run in which Patrolman II checked in at all five "
+        f"points: {all_five_late(runs, curves)}.",
+    ]
+    fig5 = (
+        f"Fig. 5: {late[3]} (the late training episode with the most check-ins); Figs. 6-7: "
+        "segments of its first final-evaluation episode."
+        if late
+        else "Figs. 5-7: its first final-evaluation episode."
+    )
+    lines += [
+        "",
+        fig5,
         "",
         "![Fig. 4](fig4_reward.png) ![Fig. 5](fig5_trajectories.png)",
         "![Fig. 6](fig6_segment_agents.png) ![Fig. 7](fig7_segment_obstacle.png)",
