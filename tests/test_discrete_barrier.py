@@ -205,8 +205,9 @@ def test_an_agent_passing_an_obstacle_keeps_its_invariant_as_the_normal_turns(x,
     D = r + radius + d_s
     p = torch.tensor(x[:2], dtype=torch.float64).view(1, 1, 2)
     v = torch.tensor(x[2:], dtype=torch.float64).view(1, 1, 2)
-    obstacle, obstacle_radius = torch.zeros(1, 1, 2, dtype=torch.float64), torch.full(
-        (1, 1), radius, dtype=torch.float64
+    obstacle, obstacle_radius = (
+        torch.zeros(1, 1, 2, dtype=torch.float64),
+        torch.full((1, 1), radius, dtype=torch.float64),
     )
 
     def room(p, v):  # phi along the best normal

@@ -920,3 +920,71 @@ def test_certificate_multipliers_reject_inactive_rows_and_sphere() -> None:
     assert not certified(inside, a_dot + margin, row, no).any()  # satisfied: it is not
     assert not certified(inside, a_dot + margin, no_row, yes).any()  # inside: no sphere
     assert certified(3 * direction, a_dot + 10, no_row, yes).all()  # outside: the sphere
+
+
+def _weighted_violation(
+    action: torch.Tensor, A: torch.Tensor, b: torch.Tensor, w: torch.Tensor
+) -> torch.Tensor:
+    """The max weighted violation ``t`` ``[*B]`` of ``action`` ``[*B, d]`` on the normalised rows
+    ``A`` ``[*B, k, d]``, ``b``, weights ``w`` ``[*B, k]``, all in float64."""
+    A, b, w, action = A.double(), b.double(), w.double(), action.double()
+    n = A.norm(dim=-1)
+    return (((A @ action.unsqueeze(-1)).squeeze(-1) - b) / n / w).amax(-1)
+
+
+def test_float32_least_violation_of_a_tangent_row() -> None:
+    """A float32 instance (from a shielded rollout): both rows demand more than the ball, the
+    least violation relaxes row 1 (weight 0.1) until it touches the ball at ``u = -a_1``, t =
+    12.1589734 (Clarabel's SOCP). Its prepared rows are unit only to float32 precision (row 1:
+    ``1 - 1.7e-8``) and the float64 repair took them as unit: the certificate rejected the exact
+    ``t``, the bisection settled 1.7e-7 below it and the answer was ``-a_0`` (t = 19.8). The
+    bisection itself, from the exact rows, lands within the ball."""
+    u = torch.tensor([-0.8392095, -0.5438082])
+    A = torch.tensor([[0.57486403, 0.818249], [-0.65840864, 0.75266063]])
+    b, w = torch.tensor([-2.8919828, -2.2158973]), torch.tensor([1.0, 0.1])
+    solutions = [
+        solve_safety_qp(u.to(dtype), A.to(dtype), b.to(dtype), relax_weight=w.to(dtype))
+        for dtype in (F32, F64)
+    ]
+    for sol in solutions:
+        assert sol.infeasible and float(sol.action.double().norm()) <= 1 + 1e-6
+        assert float(_weighted_violation(sol.action, A, b, w)) == pytest.approx(
+            12.1589734, abs=1e-5
+        )
+    # the bisection (degenerate optima) on the same instance, its float32 rows prepared
+    prepared = prepare_instances(
+        u.view(2, 1), A.T.unsqueeze(-1), b.view(2, 1), None, torch.ones(1), "norm"
+    )
+    x, lin = least_violation._gathered(prepared, w.view(2, 1), torch.tensor([0]), 2)
+    fine = tolerances._tolerance(x[0], x[3], tolerances._TOL[F64] * 1e-3)
+    t, sets, sphere = least_violation._bisected(
+        *x, lin, torch.full((1,), 20.0, dtype=F64), fine, 1 << 20
+    )
+    action = closed_form._closed_form(x[0], x[1], x[2] + t * lin, x[3], sets, sphere)
+    assert float(t) == pytest.approx(12.1589734, abs=1e-5)
+    assert float(action.norm()) <= 1 + 1e-9
+
+
+def test_float32_least_violation_matches_float64() -> None:
+    """Random infeasible float32 instances, rows past the ball among them, and copies perturbed
+    by 1e-5: the float32 answer's max weighted violation is the float64 one's (1e-6 apart; before
+    the float64 repair renormalised the rows, ~2% were off by up to 20)."""
+    gen = torch.Generator().manual_seed(0)
+    M, k = 1_000, 4
+    u, A = torch.randn(M, 2, generator=gen), torch.randn(M, k, 2, generator=gen)
+    A = A / A.norm(dim=-1, keepdim=True)
+    b = torch.randn(M, k, generator=gen) - 1
+    w = torch.where(torch.rand(M, k, generator=gen) < 0.5, 1.0, 0.1)
+    for b_e in (b, b + 1e-5 * torch.randn(M, k, generator=gen)):
+        sol32, sol64 = (
+            solve_safety_qp(u.to(dtype), A.to(dtype), b_e.to(dtype), relax_weight=w.to(dtype))
+            for dtype in (F32, F64)
+        )
+        e = sol64.infeasible
+        assert e.sum() > M / 2 and torch.equal(sol32.infeasible, e)
+        torch.testing.assert_close(
+            _weighted_violation(sol32.action, A, b_e, w)[e],
+            _weighted_violation(sol64.action, A, b_e, w)[e],
+            rtol=0,
+            atol=1e-5,
+        )

@@ -201,8 +201,7 @@ def _least_violation(
     # And a t within the feasibility tolerance of the least counts as the least: exact optima
     # the candidates miss by rounding (6e-12 to 2e-9 in 2-D rollouts) then pass instead of going
     # to the much slower bisection
-    relaxed = torch.where(lin > 0, lin, math.inf).amin(0)
-    delta = torch.maximum(4 * fine / relaxed.clamp_max(1), tol / lin.amax(0).clamp_min(1))
+    delta = torch.maximum(4 * fine / _least_weight(lin), tol / lin.amax(0).clamp_min(1))
     sets, sphere, found = _relaxed_search(
         u_hat,
         A,
@@ -221,6 +220,12 @@ def _least_violation(
     return sets, sphere, empty, t, empty & found[2], fine
 
 
+def _least_weight(lin: Tensor) -> Tensor:
+    """The least weight ``[M]`` of the relaxed rows (``lin`` ``[k, M]``, > 0), at most 1: a
+    tolerance on the rows is one of ``tolerance / weight`` on ``t``."""
+    return torch.where(lin > 0, lin, math.inf).amin(0).clamp_max(1)
+
+
 def _bisected(
     u_hat: Tensor,
     A: Tensor,
@@ -232,16 +237,22 @@ def _bisected(
     chunk_size: int,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """The relaxation ``t`` ``[M]`` of the instances :func:`_least_violation` flagged, by
-    bisection on ``[0, hi]``, and their relaxed projections' active sets and sphere flags."""
+    bisection on ``[0, hi]``, and their relaxed projections' active sets and sphere flags.
+
+    The bisection's end passes a feasibility test that accepts sets empty by up to ``fine`` on
+    the rows, so it may undercut the least violation by ``fine`` over the least weight: two such
+    margins more make the relaxed set non-empty (with two ``fine`` in ``t`` alone, a row of
+    weight 0.1 tangent to the ball is left just past it and the closed form leaves the ball)."""
     t, sphere = torch.empty_like(hi), torch.empty_like(hi, dtype=torch.bool)
     sets = hi.new_empty(len(A), len(hi), dtype=torch.long)
     per_part = max(1, _chunk_instances(chunk_size, A.shape[1], len(A)) // _SECTIONS)  # sections
     for part in torch.arange(len(hi)).split(per_part):  # multiply the memory
+        margin = 2 * fine[part] / _least_weight(lin[:, part])
         t[part] = (
             _bisect_violation(
                 A[..., part], b[:, part], radius[part], lin[:, part], fine[part], hi[part]
             )
-            + 2 * fine[part]
+            + margin
         )
         part_sets, part_sphere, _ = _relaxed_search(
             u_hat[:, part],
@@ -276,13 +287,29 @@ def _repair(
     return u, empty, sets, sphere, t, missed, fine
 
 
+def _renormalised(A: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """Rows ``A`` ``[d, k, M]``, ``b`` ``[k, M]`` divided by their norms (zero rows, the ignored
+    ``0 u <= 1``, as they are): the same half-planes, unit to float64 precision. A float32
+    instance's prepared rows are unit only to float32's, ~6e-8, and the repair's float64
+    geometry takes them as unit: a row ``a u <= beta`` then meets the ball, for
+    :func:`_project`, from ``beta = -radius`` on, not ``-radius ||a||``. For a row that is
+    tangent at the least violation (a relaxed row just past the ball) that misjudges
+    feasibility by ~6e-8 / weight in ``t``, far past the float64 tolerances: the certificate
+    rejects the exact ``t``, the bisection then settles below the least violation, and the
+    relaxed set's closed form leaves the ball."""
+    square = dot(A, A)
+    scale = torch.where(square > 0, square, 1).rsqrt()  # zero rows: no NaN gradient
+    return A * scale, b * scale
+
+
 def _gathered(
     prepared: Sequence[Tensor], relax_weight: Tensor | None, ids: Tensor, k_lin: int
 ) -> tuple[list[Tensor], Tensor]:
-    """The prepared instances ``ids`` ``[M]`` in float64, the repair's dtype, and each of their
-    rows' relaxation weight ``[k, M]``: ``relax_weight``'s ``[k_lin, N]`` (default 1) on the
-    linear rows, 0 on the box's."""
+    """The prepared instances ``ids`` ``[M]`` in float64, the repair's dtype, their rows unit
+    again in it (:func:`_renormalised`), and each of their rows' relaxation weight ``[k, M]``:
+    ``relax_weight``'s ``[k_lin, N]`` (default 1) on the linear rows, 0 on the box's."""
     x = [p[..., ids].double() for p in prepared]
+    x[1], x[2] = _renormalised(x[1], x[2])
     weight = (
         x[2].new_ones(k_lin, len(ids))
         if relax_weight is None
