@@ -19,8 +19,8 @@ TINY = [
 
 
 def test_hparams_are_the_whole_config_as_flat_scalars():
-    flat = hparams(composed("+experiment=patrol_cbf", "shield.barrier.gamma=2"))
-    assert flat["shield.barrier.gamma"] == 2.0 and flat["shield.barrier.barrier"] == "inverse"
+    flat = hparams(composed("+experiment=patrol_cbf", "shield.barrier.gamma=0.5"))
+    assert flat["shield.barrier.gamma"] == 0.5 and flat["shield.barrier.barrier"] == "discrete"
     assert flat["env.checkin_points"].startswith("[[") and flat["logger.run_name"] == "None"
     assert all(isinstance(v, int | float | str | bool) for v in flat.values())
 

@@ -1,5 +1,6 @@
 # @package _global_
-# MADDPG-CBF on the patrol task: every executed action goes through the CBF shield.
+# MADDPG-CBF on the patrol task: every executed action goes through the CBF shield (the exact
+# discrete barrier; shield=cbf_paper for the paper's inverse barrier).
 defaults:
   - override /env: patrol
-  - override /shield: cbf_paper   # the paper's barrier; shield=cbf for the exact discrete one
+  - override /shield: cbf

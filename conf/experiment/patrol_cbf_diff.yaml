@@ -8,3 +8,7 @@ shield:
   compile: false  # its backward graphs compile for minutes
 algorithm:
   compile: false  # the update cannot compile through the differentiable shield
+  # every update runs the QP's backward eagerly: 300 updates per batch would take hours
+  updates_per_batch: 50
+  lr: 1e-3
+  n_steps: 1

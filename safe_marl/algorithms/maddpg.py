@@ -52,9 +52,10 @@ class Networks(StrEnum):
 
 @dataclass
 class MADDPGConfig:
-    """Defaults from openai/maddpg (lr 1e-2, gamma 0.95, batch 1024, 2 x 64 units, tau 0.01),
-    adapted to vectorized collection: lr 1e-3 (many updates per collected batch), and an
-    annealed Gaussian exploration noise as in TorchRL's MADDPG example."""
+    """Defaults from openai/maddpg (gamma 0.95, batch 1024, 2 x 64 units, tau 0.01), adapted to
+    vectorized collection from measurements on the patrol task: 300 updates per collected batch,
+    lr 3e-3, 10-step TD targets; an annealed Gaussian exploration noise as in TorchRL's MADDPG
+    example."""
 
     centralised_critic: bool = True  # false: independent DDPG
     share_parameters: bool = False  # one parameter set per agent (MADDPG)
@@ -66,22 +67,24 @@ class MADDPGConfig:
     hidden: int = 64  # openai/maddpg: 2 layers of 64 units
     depth: int = 2
     activation: Activation = Activation.tanh  # TorchRL MADDPG example (openai/maddpg: relu)
-    lr: float = 1e-3  # openai/maddpg: 1e-2 at one update per 100 steps
+    #: openai/maddpg: 1e-2 at one update per 100 steps; 3e-3 learned the patrol task fastest of
+    #: 1e-3, 3e-3, 1e-2 at 300 updates per batch (README, "What each learning setting buys")
+    lr: float = 3e-3
     gamma: float = 0.95  # openai/maddpg
     tau: float = 0.01  # openai/maddpg soft target update
     #: TD targets over this many steps (TorchRL's ``MultiStep`` on each collected batch,
-    #: :func:`make_multi_step`); 1 is TD(0)
-    n_steps: int = 1
+    #: :func:`make_multi_step`); 1 is TD(0). 10 carries the check-in bonus and the progress
+    #: shaping back to the steps that earned them (README, "What each learning setting buys")
+    n_steps: int = 10
     batch_size: int = 1024  # openai/maddpg
     buffer_size: int = 1_000_000  # openai/maddpg
-    updates_per_batch: int = 50  # gradient steps per collected batch of episodes
+    #: gradient steps per collected batch of episodes: at 50 (openai/maddpg's one per 100 env
+    #: steps) the actor does not learn to stop at its targets within 5,000 episodes
+    updates_per_batch: int = 300
     max_grad_norm: float = 0.5  # openai/maddpg clips at 0.5
     #: rewards are multiplied by this before the loss: the patrol task pays ~200 per agent-step,
     #: and TD targets of ~4,000 under a gradient clip of 0.5 barely move the networks
     reward_scale: float = 0.01
-    #: the actor loss adds this times the mean squared pre-tanh output (openai/maddpg's
-    #: ``p_reg``, 1e-3): without it the actor saturates its tanh and stops learning there
-    param_penalty: float = 0.0
     sigma_init: float = 0.9  # TorchRL MADDPG example: annealed Gaussian noise
     sigma_end: float = 0.1
     anneal_frames: int = 200_000
@@ -90,8 +93,6 @@ class MADDPGConfig:
         require_finite(self)
         self.networks = choice(Networks, self.networks, "algorithm.networks")
         self.activation = choice(Activation, self.activation, "algorithm.activation")
-        if not self.param_penalty >= 0:
-            raise ValueError(f"algorithm.param_penalty must be >= 0, got {self.param_penalty}")
         for name in ("lr", "gamma", "tau", "max_grad_norm", "sigma_init", "reward_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"algorithm.{name} must be > 0, got {getattr(self, name)}")
@@ -184,21 +185,14 @@ def make_update(
     optimiser: torch.optim.Optimizer,
     target_updater: SoftUpdate,
     max_grad_norm: float,
-    actor_params: TensorDictModule,
-    param_penalty: float = 0.0,
 ) -> Callable[[TensorDictBase], TensorDictBase]:
-    """One gradient step of actor and critic (one backward through both losses and
-    ``param_penalty`` times the mean squared pre-tanh output of ``actor_params``, clipped
+    """One gradient step of actor and critic (one backward through both losses, clipped
     jointly), the optimiser step and the soft target update."""
     parameters = list(loss.parameters())
 
     def update(batch: TensorDictBase) -> TensorDictBase:
         losses = loss(batch)
-        total = losses["loss_actor"] + losses["loss_value"]
-        if param_penalty:
-            param = actor_params(batch.select(*actor_params.in_keys)).get(actor_params.out_keys[0])
-            total = total + param_penalty * param.pow(2).mean()
-        total.backward()
+        (losses["loss_actor"] + losses["loss_value"]).backward()
         torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
         optimiser.step()
         optimiser.zero_grad()
@@ -256,11 +250,8 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
     device = env.device
 
     actor_net = _network(cfg, n_agents, obs_dim, act_dim, False, device)
-    actor_params = TensorDictModule(
-        actor_net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "param")]
-    )
     policy = ProbabilisticActor(
-        actor_params,
+        TensorDictModule(actor_net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "param")]),
         spec=action_spec,
         in_keys=[(GROUP, "param")],
         out_keys=[(GROUP, "action")],
@@ -311,9 +302,7 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
     target_updater = SoftUpdate(loss, tau=cfg.tau)
     # foreach: one kernel per step for all parameters instead of one per parameter
     optimiser = torch.optim.Adam(loss.parameters(), cfg.lr, foreach=True)
-    update = make_update(
-        loss, optimiser, target_updater, cfg.max_grad_norm, actor_params, cfg.param_penalty
-    )
+    update = make_update(loss, optimiser, target_updater, cfg.max_grad_norm)
     if cfg.compile and safety_module is not None:
         raise ValueError(
             "algorithm.compile=true cannot compile the update through the differentiable "
