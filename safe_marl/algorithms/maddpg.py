@@ -67,14 +67,17 @@ class MADDPGConfig:
     hidden: int = 64  # openai/maddpg: 2 layers of 64 units
     depth: int = 2
     activation: Activation = Activation.tanh  # TorchRL MADDPG example (openai/maddpg: relu)
-    #: openai/maddpg: 1e-2 at one update per 100 steps; 3e-3 learned the patrol task fastest of
-    #: 1e-3, 3e-3, 1e-2 at 300 updates per batch (README, "What each learning setting buys")
+    #: openai/maddpg: 1e-2 at one update per 100 steps. Unshielded check-ins per final-evaluation
+    #: episode after 1,500 episodes at 300 updates per batch, TD(0), seed 0: 0.28 (1e-3), 0.84
+    #: (3e-3), 0.36 (1e-2) (``python train.py +experiment=patrol_maddpg train.episodes=1500
+    #: algorithm.updates_per_batch=300 algorithm.n_steps=1 algorithm.lr=...``)
     lr: float = 3e-3
     gamma: float = 0.95  # openai/maddpg
     tau: float = 0.01  # openai/maddpg soft target update
     #: TD targets over this many steps (TorchRL's ``MultiStep`` on each collected batch,
     #: :func:`make_multi_step`); 1 is TD(0). 10 carries the check-in bonus and the progress
-    #: shaping back to the steps that earned them (README, "What each learning setting buys")
+    #: shaping back to the steps that earned them (README, "What each learning setting buys";
+    #: 5 and 10 at 1,500 shielded episodes, seed 0: 1.26 and 2.00 check-ins per evaluation)
     n_steps: int = 10
     batch_size: int = 1024  # openai/maddpg
     buffer_size: int = 1_000_000  # openai/maddpg

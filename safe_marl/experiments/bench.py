@@ -546,7 +546,7 @@ def bench_update(calls: int) -> list[dict]:
             "terminated": batch["next", "agents", "terminated"],
         },
     )
-    updates = cfg.updates_per_batch  # each call: the gradient steps of one collected batch
+    updates = 50  # each call: 50 gradient steps on minibatches drawn in one replay call
 
     def plain_steps() -> None:
         for _ in range(updates):

@@ -308,11 +308,12 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
     positions, obstacles, _ = first_eval_episode(run)
     pair = np.linalg.norm(positions[:, 0] - positions[:, 1], axis=-1)
     obstacle = np.linalg.norm(positions[:, :, None] - obstacles[None, None], axis=-1).min((1, 2))
-    late = late_training_episode(run)
-    if late is None:
+    late_episode = late_training_episode(run)
+    if late_episode is None:
         trajectory_figure(run, out / "fig5_trajectories.png")
     else:
-        trajectory_figure(run, out / "fig5_trajectories.png", title=late[3], episode=late[:3])
+        *episode, caption = late_episode
+        trajectory_figure(run, out / "fig5_trajectories.png", title=caption, episode=episode)
     trajectory_figure(
         run,
         out / "fig6_segment_agents.png",
@@ -383,9 +384,9 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
         f"points: {all_five_late(runs, curves)}.",
     ]
     fig5 = (
-        f"Fig. 5: {late[3]} (the late training episode with the most check-ins); Figs. 6-7: "
-        "segments of its first final-evaluation episode."
-        if late
+        f"Fig. 5: {late_episode[3]} (the late training episode with the most check-ins); "
+        "Figs. 6-7: segments of its first final-evaluation episode."
+        if late_episode
         else "Figs. 5-7: its first final-evaluation episode."
     )
     lines += [
