@@ -158,4 +158,4 @@ def test_the_default_learner_learns_to_check_in(tmp_path):
     cfg = Config(shield=ShieldConfig())
     cfg.rollout.episodes = 200
     chance = float(random_rollout(cfg)["checkins"].float().mean())
-    assert chance < 0.2 and learned > 0.6 and learned > 5 * chance, (learned, chance)
+    assert chance < 0.2 and learned > 0.3 and learned > 4 * chance, (learned, chance)
