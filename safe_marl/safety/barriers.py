@@ -83,107 +83,6 @@ def braking_bound(
     return torch.where(rest >= 0, -(y + rate) / dt, 2 * (c - gap - rate * dt) / dt**2)
 
 
-#: the braking normal's search (:func:`braking_normal`): a grid of this many intervals over the
-#: half circle facing away from the entity; this many of its local maxima refined by bisection
-NORMAL_GRID = 16
-NORMAL_STARTS = 2
-NORMAL_BISECTIONS = 20
-#: margins closer than this (a distance) count as equal (far above float32 rounding)
-NORMAL_TIE = 1e-5
-
-
-def braking_margin(
-    cos: Tensor,
-    sin: Tensor,
-    distance: Tensor,
-    rates: tuple[Tensor, Tensor],
-    other_rates: tuple[Tensor, Tensor],
-    braking: Tensor | float,
-) -> tuple[Tensor, Tensor]:
-    """``F = w.dp - (max(0, -w.v_a)^2 + max(0, w.v_b)^2) / (2 beta)`` for ``w = cos u + sin u_perp``
-    (``u = dp / n``, angle ``theta``) and its derivative ``dF/dtheta``: the pair's gap along the
-    unit normal ``w`` beyond the two stopping excursions toward each other (``v_b = 0`` for a
-    static entity). ``rates`` are ``(u.v_a, u_perp.v_a)``, ``other_rates`` the same of ``v_b``;
-    ``distance`` is ``n``.
-
-    The two excursions are added before they are subtracted, so that both agents of a pair, which
-    see ``-dp`` and swapped velocities of each other, compute the same value bit for bit."""
-    own = (cos * rates[0] + sin * rates[1]).clamp(max=0)
-    other = (cos * other_rates[0] + sin * other_rates[1]).clamp(min=0)
-    own_turn = cos * rates[1] - sin * rates[0]
-    other_turn = cos * other_rates[1] - sin * other_rates[0]
-    value = cos * distance - (own**2 + other**2) / (2 * braking)
-    slope = -sin * distance - (own * own_turn + other * other_turn) / braking
-    return value, slope
-
-
-def braking_normal(
-    dp: Tensor, velocity: Tensor, other_velocity: Tensor | None, braking: Tensor | float
-) -> Tensor:
-    """The unit normal ``w`` ``[2, ...]`` along which the pair's braking invariant has the most
-    room (ours): the maximiser of :func:`braking_margin` over the half circle facing away from
-    the entity.
-
-    Why the maximiser (``docs/safety.md``): each row keeps the 1-D braking invariant along its
-    ``w`` over the step, and the next step may use any normal. The largest margin over all
-    normals is at least the margin along the one just used, so it stays >= 0 when the normals
-    rotate: with the centre line ``dp / n`` it need not (an agent passing an obstacle sideways
-    gains approach speed along the rotating centre line), and the centre line also makes an agent
-    that passes an entity brake as if it were heading for it. Found from a grid of
-    :data:`NORMAL_GRID` intervals (``w = dp / n`` included): its :data:`NORMAL_STARTS` best local
-    maxima are refined by bisection on the sign of the slope (better conditioned in float32 than
-    comparing values near a flat maximum), and the normals perpendicular to each velocity, where
-    the margin has a kink, are candidates too. The margin is a cosine minus two clipped squared
-    cosines. 2-D only (``d != 2``: the centre line).
-
-    Args:
-        dp: ``[d, ...]`` ``p_a - p_b``.
-        velocity: ``[d, ...]`` ``v_a`` (or the relative velocity, with ``other_velocity=None``).
-        other_velocity: ``[d, ...]`` ``v_b``, or ``None`` for a static entity.
-    """
-    n = norm(dp)
-    u = dp / n.clamp_min(1e-12)
-    if len(dp) != 2:
-        return u
-    perp = torch.stack([-u[1], u[0]])
-    zero = torch.zeros_like(n)
-    velocities = [velocity] + ([] if other_velocity is None else [other_velocity])
-    rates = [(dot(u, v), dot(perp, v)) for v in velocities]
-    own, other = rates[0], (zero, zero) if other_velocity is None else rates[1]
-
-    def margin(theta: Tensor) -> tuple[Tensor, Tensor]:
-        return braking_margin(theta.cos(), theta.sin(), n, own, other, braking)
-
-    step = math.pi / NORMAL_GRID
-    grid = torch.linspace(
-        -math.pi / 2, math.pi / 2, NORMAL_GRID + 1, dtype=n.dtype, device=n.device
-    )
-    grid = grid.view(-1, *[1] * n.dim()).expand(-1, *n.shape)
-    on_grid = margin(grid)[0]
-    lower = torch.cat([on_grid[:1], on_grid[:-1]])
-    upper = torch.cat([on_grid[1:], on_grid[-1:]])
-    peaks = torch.where((on_grid >= lower) & (on_grid >= upper), on_grid, -math.inf)
-    # a grid maximum brackets a maximum within one step on either side
-    low = grid.gather(0, peaks.topk(NORMAL_STARTS, dim=0).indices) - step
-    high = low + 2 * step
-    for _ in range(NORMAL_BISECTIONS):
-        mid = (low + high) / 2
-        rising = margin(mid)[1] > 0
-        low, high = torch.where(rising, mid, low), torch.where(rising, high, mid)
-    theta = [(low + high) / 2]
-    for along, across in rates:  # v = along u + across perp; its perpendicular: (-across, along)
-        facing = torch.where(across > 0, -1.0, 1.0).to(n.dtype)
-        theta.append(torch.atan2(along * facing, -across * facing).unsqueeze(0))
-    theta = torch.cat(theta)
-    # of the candidates within NORMAL_TIE of the best, the one nearest the centre line: a
-    # near-tie then resolves the same way whatever the rounding (eager or compiled)
-    value = margin(theta)[0]
-    near_best = value >= value.amax(0, keepdim=True) - NORMAL_TIE
-    choice = torch.where(near_best, -theta.abs(), -math.inf).argmax(0, keepdim=True)
-    theta = theta.gather(0, choice)[0]
-    return theta.cos() * u + theta.sin() * perp
-
-
 def discrete_pair_barrier(
     dp: Tensor,
     dv: Tensor,
@@ -193,18 +92,18 @@ def discrete_pair_barrier(
     decay: float = 1.0,
     decay_distance: float = math.inf,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """The exact discrete-time row of a pair (ours): :func:`braking_bound` along the
-    :func:`braking_normal` ``w`` of the relative state.
+    """The exact discrete-time row of a pair (ours): :func:`braking_bound` along ``w = dp / n``.
 
     ``w.dp - D`` lower-bounds ``n - D`` at every later time, so keeping the 1-D invariant along
     ``w`` over the step keeps the pair apart. Returns ``(row, rhs, gap, in_domain)`` like
-    :func:`pair_barrier`: ``row = -w``, ``rhs = -alpha*`` on the relative acceleration, the gap
-    along ``w`` and whether ``n - D > DOMAIN_EPS``.
+    :func:`pair_barrier`: ``row = -w``, ``rhs = -alpha*`` on the relative acceleration, and
+    whether ``n - D > DOMAIN_EPS``.
     """
-    w = braking_normal(dp, dv, None, braking)
-    gap = dot(w, dp) - distance
+    n = norm(dp)
+    gap = n - distance
+    w = dp / n.clamp_min(1e-12)
     bound = braking_bound(gap, dot(w, dv), braking, dt, decay, decay_distance)
-    return -w, -bound, gap, norm(dp) - distance > DOMAIN_EPS
+    return -w, -bound, gap, gap > DOMAIN_EPS
 
 
 def discrete_shared_barrier(
@@ -219,9 +118,8 @@ def discrete_shared_barrier(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """The exact discrete-time row of agent ``a`` against a cooperative neighbour ``b`` (ours).
 
-    Each agent of the pair owns a share of the gap ``s = w.dp - D`` along the pair's
-    :func:`braking_normal` ``w`` (the same line for both) that it keeps with its own
-    :func:`braking_bound` (braking ``beta`` of its own): its stopping
+    Each agent of the pair owns a share of the gap ``s = n - D`` along ``w = dp / n`` that it
+    keeps with its own :func:`braking_bound` (braking ``beta`` of its own): its stopping
     excursion toward the other, ``E = max(0, approach speed)^2 / (2 beta)``, plus half of what
     is left, ``rho_a = (s + E_a - E_b) / 2`` (both agents compute the same split from the same
     states; the shares sum to ``s``). An agent moving away counts nothing on it: the neighbour
@@ -232,9 +130,10 @@ def discrete_shared_barrier(
     w = dp / n.clamp_min(1e-12)
     rate, other_rate = dot(w, velocity), -dot(w, other_velocity)  # away from each other
     excursion = (rate.clamp(max=0) ** 2 - other_rate.clamp(max=0) ** 2) / (2 * braking)
-    share = (dot(w, dp) - distance + excursion) / 2
+    gap = n - distance
+    share = (gap + excursion) / 2
     bound = braking_bound(share, rate, braking, dt, decay, decay_distance)
-    return -w, -bound, share, norm(dp) - distance > DOMAIN_EPS
+    return -w, -bound, share, gap > DOMAIN_EPS
 
 
 def discrete_wall_barrier(
