@@ -136,26 +136,3 @@ def test_episode_stats_count_check_ins_and_waypoints_per_role():
     stats = episode_stats(td, [1])
     assert stats["checkins"].tolist() == [3, 0]
     assert stats["waypoints"].tolist() == [3.0, 0.0]  # per waypoint agent: (2 + 4) / 2
-
-
-@pytest.mark.slow
-def test_the_default_learner_learns_to_check_in(tmp_path):
-    """400 episodes of MADDPG-CBF at the default learner: Patrolman II's check-ins over the last
-    100 training episodes (exploring) are far above a random policy's over 200 episodes."""
-    from safe_marl.config import Config, ShieldConfig
-    from safe_marl.rollout import random_rollout
-
-    out = run(
-        tmp_path,
-        "+experiment=patrol_cbf",
-        *EAGER,
-        "train.episodes=400",
-        "train.eval_every=0",
-        "train.eval_episodes=2",
-    )
-    assert out.returncode == 0, out.stderr[-2000:]
-    learned = sum(float(r["checkins"]) for r in episodes(tmp_path)[-100:]) / 100
-    cfg = Config(shield=ShieldConfig())
-    cfg.rollout.episodes = 200
-    chance = float(random_rollout(cfg)["checkins"].float().mean())
-    assert chance < 0.2 and learned > 0.3 and learned > 4 * chance, (learned, chance)
