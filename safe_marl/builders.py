@@ -59,8 +59,9 @@ def make_env(
     return TransformedEnv(env, shield)
 
 
-def make_differentiable_shield(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> TensorDictModule:
-    """The same safety layer as a differentiable ``TensorDictModule`` for the actor loss."""
+def make_shield_module(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> TensorDictModule:
+    """The same safety layer as a ``TensorDictModule`` on batches (differentiable: the actor
+    loss may train through it; the projection loss calls it without gradients)."""
     return make_safety_module(
         make_safety_filter(env_cfg, shield_cfg), **shield_state_keys(env_cfg, shield_cfg)
     )

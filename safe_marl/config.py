@@ -65,15 +65,31 @@ class ShieldConfig:
     noncooperative_barrier: bool = True
     #: steps by which each agent perceives the other agents' states late (0: no delay)
     sensing_delay: int = 0
-    #: beyond the paper: each agent's training reward loses this times its squared correction
-    #: ``||u_safe - u_nominal||^2`` per step (0: off), so the policy learns to need the shield less
+    #: beyond the paper: each agent's training reward loses this times its correction
+    #: ``||u_safe - u_nominal||^p`` per step (0: off), so the policy learns to need the shield less
     correction_penalty: float = 0.0
+    #: ``p`` of the correction penalty: 2 charges small corrections almost nothing, 1 charges
+    #: every intervention in proportion to its size
+    correction_penalty_power: float = 2.0
+    #: beyond the paper: the actor's loss adds this times ``||u - P(u)||^2``, the squared
+    #: distance of its action ``u`` on replayed states to the shield's safe action ``P(u)``
+    #: (0: off), so that the actor learns to propose what the shield would let through
+    projection_loss: float = 0.0
 
     def __post_init__(self) -> None:
         self.learn_from = choice(LearnFrom, self.learn_from, "shield.learn_from")
         if not 0 <= self.correction_penalty < float("inf"):
             raise ValueError(
                 f"shield.correction_penalty must be finite and >= 0, got {self.correction_penalty}"
+            )
+        if not 0 <= self.projection_loss < float("inf"):
+            raise ValueError(
+                f"shield.projection_loss must be finite and >= 0, got {self.projection_loss}"
+            )
+        if not 0 < self.correction_penalty_power < float("inf"):
+            raise ValueError(
+                "shield.correction_penalty_power must be finite and > 0, got "
+                f"{self.correction_penalty_power}"
             )
         self.bound = choice(Bound, self.bound, "shield.bound")
         if self.learn_from == "nominal" and self.differentiable:

@@ -11,7 +11,7 @@ from matplotlib.figure import Figure
 from PIL import Image
 
 from safe_marl.algorithms import make_maddpg
-from safe_marl.builders import make_differentiable_shield, make_env
+from safe_marl.builders import make_env, make_shield_module
 from safe_marl.config import Config
 from safe_marl.envs.drawing import AGENT_COLOURS, draw_arena, rgb_frame
 from safe_marl.training import CHECKPOINT, check_settings, evaluate, load_checkpoint
@@ -26,7 +26,7 @@ def evaluate_run(cfg: Config, run_dir: Path) -> dict[str, float]:
     :data:`TRAJECTORIES` (every agent's path in the first episode) and :data:`ANIMATION`."""
     env = make_env(cfg.env, cfg.shield, 1, cfg.seed, cfg.device)
     differentiable = cfg.shield.enabled and cfg.shield.differentiable
-    safety = make_differentiable_shield(cfg.env, cfg.shield) if differentiable else None
+    safety = make_shield_module(cfg.env, cfg.shield) if differentiable else None
     algo = make_maddpg(env, cfg.algorithm, safety)
     state = load_checkpoint(run_dir / CHECKPOINT)
     check_settings(state, cfg, ignore=("num_envs",))  # the policy does not depend on it

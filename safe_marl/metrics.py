@@ -40,4 +40,6 @@ def episode_stats(rollout: TensorDictBase, checkin_agents: list[int]) -> dict[st
     if "shield_intervened" in agents.keys():
         stats["shield_interventions"] = agents["shield_intervened"].sum((1, 2, 3))
         stats["shield_infeasible"] = agents["shield_infeasible"].sum((1, 2, 3))
+        # mean ||u_safe - u_nominal|| per agent-step
+        stats["shield_correction"] = agents["shield_correction"].mean((1, 2, 3))
     return stats

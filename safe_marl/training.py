@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from safe_marl.algorithms import make_maddpg
 from safe_marl.algorithms.maddpg import make_multi_step
-from safe_marl.builders import make_differentiable_shield, make_env, shield_state_keys
+from safe_marl.builders import make_env, make_shield_module, shield_state_keys
 from safe_marl.config import Config, ShieldConfig
 from safe_marl.metrics import episode_stats
 
@@ -40,9 +40,9 @@ def save_atomically(obj: object, path: Path) -> None:
 
 def _replay_keys(cfg: Config) -> list[NestedKey]:
     """What a transition keeps: observations, action, reward, done flags, and the safety state
-    when the loss differentiates through the safety layer."""
+    when the loss uses the safety layer (differentiated or for the projection loss)."""
     state: list[NestedKey] = [("agents", "observation")]
-    if cfg.shield.enabled and cfg.shield.differentiable:
+    if cfg.shield.enabled and (cfg.shield.differentiable or cfg.shield.projection_loss):
         state += [
             ("agents", "position"),
             ("agents", "velocity"),
@@ -114,11 +114,13 @@ def evaluate(
     return {k: float(v.float().mean()) for k, v in stats.items()}, td
 
 
-def penalised(reward: torch.Tensor, correction: torch.Tensor, penalty: float) -> torch.Tensor:
+def penalised(
+    reward: torch.Tensor, correction: torch.Tensor, penalty: float, power: float = 2.0
+) -> torch.Tensor:
     """The training reward with the shield's corrections paid for (beyond the paper):
-    ``r - penalty ||u_safe - u_nominal||^2`` per agent-step, so that the nominal policy learns
-    to need the shield less. ``correction`` is the shield's ``shield_correction``."""
-    return reward - penalty * correction**2
+    ``r - penalty ||u_safe - u_nominal||^power`` per agent-step, so that the nominal policy
+    learns to need the shield less. ``correction`` is the shield's ``shield_correction``."""
+    return reward - penalty * correction**power
 
 
 def evaluations(
@@ -196,10 +198,12 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     final evaluation's trajectories into ``run_dir``. Returns summary numbers."""
     torch.manual_seed(cfg.seed)
     env = make_env(cfg.env, cfg.shield, cfg.train.num_envs, cfg.seed, cfg.device)
-    safety = None
+    safety = projection = None
     if cfg.shield.enabled and cfg.shield.differentiable:
-        safety = make_differentiable_shield(cfg.env, cfg.shield)
-    algo = make_maddpg(env, cfg.algorithm, safety)
+        safety = make_shield_module(cfg.env, cfg.shield)
+    if cfg.shield.enabled and cfg.shield.projection_loss:
+        projection = (make_shield_module(cfg.env, cfg.shield), cfg.shield.projection_loss)
+    algo = make_maddpg(env, cfg.algorithm, safety, projection)
 
     start_episode, collisions = 0, 0
     fingerprint = _fingerprint(cfg)
@@ -276,7 +280,10 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                 batch.set(
                     ("next", "agents", "reward"),
                     penalised(
-                        reward, correction.reshape(reward.shape), cfg.shield.correction_penalty
+                        reward,
+                        correction.reshape(reward.shape),
+                        cfg.shield.correction_penalty,
+                        cfg.shield.correction_penalty_power,
                     ),
                 )
             if cfg.algorithm.n_steps > 1:
@@ -292,8 +299,8 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
             means = {k: float(v[:take].float().mean()) for k, v in stats.items()}
             for key, value in means.items():
                 logger.log_scalar(f"train/{key}", value, step=episode)
-            for key in ("loss_actor", "loss_value"):
-                logger.log_scalar(f"train/{key}", losses[key].item(), step=episode)
+            for key, value in losses.items():
+                logger.log_scalar(f"train/{key}", value.item(), step=episode)
             bar.update(take)
             bar.set_postfix(
                 mean_return=f"{means['total_reward']:.0f}",

@@ -7,7 +7,7 @@ import pytest
 from hydra import compose, initialize
 
 from safe_marl.algorithms import make_maddpg
-from safe_marl.builders import make_differentiable_shield, make_env
+from safe_marl.builders import make_env, make_shield_module
 from safe_marl.config import Config, register_configs, to_config
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
@@ -28,7 +28,7 @@ def test_every_experiment_composes_and_builds(experiment):
         "algorithm.compile=false",
     )
     env = make_env(cfg.env, cfg.shield, 2, cfg.seed)
-    safety = make_differentiable_shield(cfg.env, cfg.shield) if cfg.shield.enabled else None
+    safety = make_shield_module(cfg.env, cfg.shield) if cfg.shield.enabled else None
     algo = make_maddpg(env, cfg.algorithm, safety)
     td = algo.explore(env.reset())
     assert env.step(td)["next", "agents", "reward"].shape == (2, cfg.env.n_agents, 1)

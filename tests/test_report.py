@@ -28,6 +28,7 @@ FIELDS = [
     "checkins",
     "shield_interventions",
     "shield_infeasible",
+    "shield_correction",
 ]
 
 
@@ -47,6 +48,8 @@ def make_run(
                 "d_s": env.d_s,
                 "agent_radius": env.agent_radius,
                 "checkin_points": env.checkin_points,
+                "max_steps": 10,
+                "n_agents": 2,
             },
         },
         folder / ".hydra" / "config.yaml",
@@ -66,6 +69,7 @@ def make_run(
                     "checkins": k,
                     "shield_interventions": 5 if shield else 0,
                     "shield_infeasible": 1 if shield else 0,
+                    "shield_correction": 0.1 * (i + 1) if shield else 0,
                 }
             )
     td = PatrolEnv(num_envs=2, seed=seed).rollout(10, break_when_any_done=False)
@@ -157,6 +161,8 @@ def test_the_shield_off_table_reads_each_runs_final_evaluation_without_the_shiel
     summary = {
         "final_eval_shield_off_collision": 1.0,
         "final_eval_shield_off_entity_collision": 0.25,
+        "final_eval_shield_off_violations_agent": 2.0,
+        "final_eval_shield_off_violations_obstacle": 1.5,
         "final_eval_shield_off_violations_wall": 12.0,
         "final_eval_shield_off_checkins": 0.5,
     }
@@ -166,7 +172,7 @@ def test_the_shield_off_table_reads_each_runs_final_evaluation_without_the_shiel
     OmegaConf.save(config, tmp_path / "0" / ".hydra" / "config.yaml")
     lines = shield_off_table(load_runs(tmp_path))
     # last 10% of 4 episodes = the last one: 3 check-ins, 5 interventions of 20 agent-steps
-    assert lines[-1] == "| MADDPG-CBF | 0 | 3.00 | 25.0% | 25% | 12.0 | 0.50 |"
+    assert lines[-1] == "| MADDPG-CBF | 0 | 3.00 | 25.0% | 25% | 3.5 | 12.0 | 0.50 |"
     assert shield_off_table(load_runs(tmp_path / "0")) == lines  # one folder, same table
 
 
@@ -190,3 +196,13 @@ def test_fig5_is_the_saved_late_episode_and_the_report_counts_all_five_check_ins
     text = write_report(tmp_path, window=2).read_text()
     assert "checked in at all five points: MADDPG-CBF: 3 of 8." in text
     assert "Fig. 5: MADDPG-CBF, seed 0: training episode 48, 3 check-ins" in text
+
+
+def test_the_shield_use_figure_draws_only_shielded_runs(tmp_path):
+    from safe_marl.experiments.report import shield_use_figure
+
+    make_run(tmp_path / "0", 0, False, [40] * 4, [0] * 4, [0] * 4)
+    path = tmp_path / "fig8.png"
+    assert not shield_use_figure(load_runs(tmp_path), 2, path) and not path.exists()
+    make_run(tmp_path / "1", 0, True, [40] * 4, [0] * 4, [0] * 4)
+    assert shield_use_figure(load_runs(tmp_path), 2, path) and path.stat().st_size > 0

@@ -4,6 +4,9 @@ import torch
 from tensordict.nn import TensorDictModule
 from test_configs import composed
 
+from safe_marl.algorithms.maddpg import make_maddpg, make_projection, projection_distance
+from safe_marl.builders import make_env, make_shield_module
+from safe_marl.config import ShieldConfig
 from safe_marl.training import evaluations, penalised
 
 
@@ -14,6 +17,9 @@ def test_the_penalty_charges_each_agent_its_squared_correction():
         penalised(reward, correction, 40.0), torch.tensor([[[200.0], [220.0]]])
     )
     torch.testing.assert_close(penalised(reward, correction, 0.0), reward)
+    torch.testing.assert_close(  # power 1: 40 * 0.5
+        penalised(reward, correction, 40.0, power=1.0), torch.tensor([[[200.0], [210.0]]])
+    )
 
 
 def test_shield_off_evaluation_catches_a_policy_that_leans_on_the_shield():
@@ -26,3 +32,41 @@ def test_shield_off_evaluation_catches_a_policy_that_leans_on_the_shield():
     stats, _ = evaluations(cfg, into_the_wall, seed=0)
     assert stats["collision"] == 0 and stats["shield_interventions"] > 0
     assert stats["shield_off_collision"] == 1 and stats["shield_off_violations_wall"] > 0
+
+
+def test_the_projection_loss_is_the_squared_distance_with_its_exact_gradient():
+    action = torch.tensor([[1.0, 0.0], [0.0, 0.5]], requires_grad=True)
+    projected = torch.tensor([[0.5, 0.0], [0.0, 0.5]], requires_grad=True)
+    distance = projection_distance(action, projected)
+    torch.testing.assert_close(distance, torch.tensor(0.125))  # (0.5^2 + 0) / 2 agents
+    distance.backward()
+    torch.testing.assert_close(action.grad, torch.tensor([[0.5, 0.0], [0.0, 0.0]]))
+    assert projected.grad is None  # the safe action is a target, the QP is not differentiated
+
+
+def test_the_projection_loss_teaches_the_actor_what_the_shield_lets_through():
+    # agents pressed against the +x wall and moving into it, an actor that pushes further in:
+    # the projection loss alone, on these states, pulls its actions into the shield's safe set
+    torch.manual_seed(0)
+    cfg = composed("+experiment=patrol_cbf", "shield.compile=false", "algorithm.compile=false")
+    env = make_env(cfg.env, ShieldConfig(enabled=False), 64, 0)
+    algo = make_maddpg(env, cfg.algorithm)
+    batch = env.reset()
+    batch["agents", "position"][..., 0] = 0.8
+    batch["agents", "position"][..., 1] = torch.linspace(-0.8, 0.8, 64).unsqueeze(-1)
+    batch["agents", "velocity"][..., 0] = 0.5
+    with torch.no_grad():
+        algo.policy.module[0].module.biases[-1][..., 0] += 3.0  # tanh(3) ~ full thrust along +x
+    projected = make_projection(algo.policy, make_shield_module(cfg.env, cfg.shield))
+
+    def distance() -> torch.Tensor:
+        action = algo.policy(batch.select(("agents", "observation")))["agents", "action"]
+        return projection_distance(action, projected(batch))
+
+    before = float(distance().detach())
+    optimiser = torch.optim.Adam(algo.policy.parameters(), 1e-2)
+    for _ in range(100):
+        distance().backward()
+        optimiser.step()
+        optimiser.zero_grad()
+    assert before > 0.5 and float(distance()) < 0.05 * before

@@ -86,6 +86,17 @@ def test_differentiable_shield_with_observed_cooperation(tmp_path):
 
 
 @pytest.mark.slow
+def test_the_projection_loss_is_part_of_the_update(tmp_path):
+    out = run(tmp_path, "+experiment=patrol_cbf", *TINY, *EAGER, "shield.projection_loss=1")
+    assert out.returncode == 0, out.stderr[-3000:]
+    logged = tmp_path / "logs" / tmp_path.name / "scalars" / "train" / "loss_projection.csv"
+    with open(logged) as f:
+        distances = [float(row[-1]) for row in csv.reader(f)]
+    # the untrained actor pushes through some barrier rows: its distance to the safe set is > 0
+    assert len(distances) == 2 and max(distances) > 0
+
+
+@pytest.mark.slow
 def test_swarm_of_16_agents_is_shielded(tmp_path):
     out = run(tmp_path, "+experiment=swarm_cbf", "env.n_agents=16", *TINY, *EAGER)
     assert out.returncode == 0, out.stderr[-3000:]

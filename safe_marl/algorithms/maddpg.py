@@ -13,11 +13,11 @@ from enum import StrEnum
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import ReplayBuffer
 from torchrl.data.postprocs import MultiStep
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
 from torchrl.modules import (
     AdditiveGaussianModule,
     MultiAgentMLP,
@@ -31,6 +31,8 @@ from safe_marl.algorithms.networks import BatchedMLP
 from safe_marl.checks import choice, require_finite
 
 GROUP = "agents"
+#: where :meth:`MADDPG.learn` puts the shield's answer to the current actor's action
+PROJECTED_ACTION = (GROUP, "projected_action")
 
 
 class Activation(StrEnum):
@@ -125,8 +127,11 @@ class MADDPG:
     target_updater: SoftUpdate
     optimiser: torch.optim.Optimizer
 
-    #: one gradient step on a sampled batch, returning the two losses (:func:`make_update`)
+    #: one gradient step on a sampled batch, returning the losses (:func:`make_update`)
     update: Callable[[TensorDictBase], TensorDictBase]
+    #: the safe action of the current actor on a batch (:func:`make_projection`), for the
+    #: projection loss; ``None``: no projection loss
+    projection: Callable[[TensorDictBase], torch.Tensor] | None = None
 
     def learn(self, replay: ReplayBuffer, updates: int, batch_size: int) -> TensorDictBase:
         """``updates`` gradient steps on minibatches of ``replay``; returns the last losses.
@@ -135,8 +140,34 @@ class MADDPG:
         so this is the same distribution as one draw per step, with one call's overhead."""
         batches = replay.sample(updates * batch_size).reshape(updates, batch_size)
         for batch in batches.unbind(0):
+            if self.projection is not None:
+                batch.set(PROJECTED_ACTION, self.projection(batch))
             losses = self.update(batch)
         return losses
+
+
+def projection_distance(action: torch.Tensor, projected: torch.Tensor) -> torch.Tensor:
+    """The projection loss (beyond the paper): ``mean ||u - P(u)||^2`` over agents and samples,
+    with ``P(u)`` the shield's safe action for the actor's ``u``, held constant. Its gradient is
+    the exact gradient of the squared distance to the safe set, ``2 (u - P(u))`` (the gradient
+    of a convex set's squared distance function), so the QP is solved but never
+    differentiated."""
+    return (action - projected.detach()).pow(2).sum(-1).mean()
+
+
+def make_projection(
+    policy: TensorDictModuleBase, safety_module: TensorDictModule
+) -> Callable[[TensorDictBase], torch.Tensor]:
+    """``batch -> P(policy(batch))``: the safety layer's action for the current deterministic
+    actor on replayed states (``safety_module`` reads the safety state the batch carries)."""
+    action_key = policy.out_keys[-1]
+    keys = [k for k in dict.fromkeys([*policy.in_keys, *safety_module.in_keys]) if k != action_key]
+
+    def projected(batch: TensorDictBase) -> torch.Tensor:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            return safety_module(policy(batch.select(*keys))).get(action_key)
+
+    return projected
 
 
 def make_multi_step(gamma: float, n_steps: int) -> Callable[[TensorDictBase], TensorDictBase]:
@@ -188,19 +219,30 @@ def make_update(
     optimiser: torch.optim.Optimizer,
     target_updater: SoftUpdate,
     max_grad_norm: float,
+    policy: TensorDictModuleBase | None = None,
+    projection_weight: float = 0.0,
 ) -> Callable[[TensorDictBase], TensorDictBase]:
     """One gradient step of actor and critic (one backward through both losses, clipped
-    jointly), the optimiser step and the soft target update."""
+    jointly), the optimiser step and the soft target update. With ``projection_weight``, the
+    actor's loss adds that times :func:`projection_distance` of ``policy``'s action to the
+    batch's ``PROJECTED_ACTION``."""
     parameters = list(loss.parameters())
+    kept = ["loss_actor", "loss_value"] + (["loss_projection"] if projection_weight else [])
 
     def update(batch: TensorDictBase) -> TensorDictBase:
         losses = loss(batch)
-        (losses["loss_actor"] + losses["loss_value"]).backward()
+        total = losses["loss_actor"] + losses["loss_value"]
+        if projection_weight:
+            action = policy(batch.select(*policy.in_keys)).get(policy.out_keys[-1])
+            distance = projection_distance(action, batch.get(PROJECTED_ACTION))
+            losses.set("loss_projection", distance)
+            total = total + projection_weight * distance
+        total.backward()
         torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
         optimiser.step()
         optimiser.zero_grad()
         target_updater.step()
-        return losses.select("loss_actor", "loss_value").detach()
+        return losses.select(*kept).detach()
 
     return update
 
@@ -239,13 +281,21 @@ def _network(
     )
 
 
-def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None = None) -> MADDPG:
+def make_maddpg(
+    env: EnvBase,
+    cfg: MADDPGConfig,
+    safety_module: nn.Module | None = None,
+    projection: tuple[TensorDictModule, float] | None = None,
+) -> MADDPG:
     """Assemble MADDPG for ``env`` (its ``"agents"`` group, README "Data contract").
 
     Args:
         safety_module: if given (a :func:`~safe_marl.safety.make_safety_module`), the *loss*
             differentiates through it: the critic sees, and the actor's gradient flows through,
             the safe action ``safety(policy(obs))``.
+        projection: ``(safety module, weight)``: the actor's loss adds ``weight`` times its
+            :func:`projection_distance` to the safe set of that safety module (which must not
+            be differentiated: it is called without gradients).
     """
     action_spec = env.full_action_spec_unbatched[GROUP, "action"]
     n_agents, act_dim = action_spec.shape
@@ -305,7 +355,8 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
     target_updater = SoftUpdate(loss, tau=cfg.tau)
     # foreach: one kernel per step for all parameters instead of one per parameter
     optimiser = torch.optim.Adam(loss.parameters(), cfg.lr, foreach=True)
-    update = make_update(loss, optimiser, target_updater, cfg.max_grad_norm)
+    weight = 0.0 if projection is None else projection[1]
+    update = make_update(loss, optimiser, target_updater, cfg.max_grad_norm, policy, weight)
     if cfg.compile and safety_module is not None:
         raise ValueError(
             "algorithm.compile=true cannot compile the update through the differentiable "
@@ -320,4 +371,5 @@ def make_maddpg(env: EnvBase, cfg: MADDPGConfig, safety_module: nn.Module | None
                 "guard_filter_fn": _identity_and_tensor_guards,
             },
         )
-    return MADDPG(policy, explore, loss, target_updater, optimiser, update)
+    projected = None if projection is None else make_projection(policy, projection[0])
+    return MADDPG(policy, explore, loss, target_updater, optimiser, update, projected)

@@ -234,9 +234,9 @@ def shield_off_table(runs: list[Run]) -> list[str]:
     lines = [
         "",
         "| | training collision episodes | check-ins, last 10% | interventions, last 10% | "
-        "without the shield: collision episodes (agents, obstacles) | wall violation steps "
-        "| check-ins |",
-        "|---|---|---|---|---|---|---|",
+        "without the shield: collision episodes (agents, obstacles) | agent and obstacle "
+        "violation steps | wall violation steps | check-ins |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for label in sorted({r.label for r in runs}):
         own = [r for r in runs if r.label == label]
@@ -259,14 +259,48 @@ def shield_off_table(runs: list[Run]) -> list[str]:
         )
         off = [
             np.mean([x[f"{prefix}{k}"] for x in final])
-            for k in ("entity_collision", "violations_wall", "checkins")
+            for k in (
+                "entity_collision",
+                "violations_agent",
+                "violations_obstacle",
+                "violations_wall",
+                "checkins",
+            )
         ]
         lines.append(
             f"| {label} | {sum(int(r.columns['collision'].sum()) for r in own):,} | "
-            f"{checkins.mean():.2f} | {interventions} | {off[0]:.0%} | {off[1]:.1f} | "
-            f"{off[2]:.2f} |"
+            f"{checkins.mean():.2f} | {interventions} | {off[0]:.0%} | {off[1] + off[2]:.1f} | "
+            f"{off[3]:.1f} | {off[4]:.2f} |"
         )
     return lines
+
+
+def shield_use_figure(runs: list[Run], window: int, path: Path) -> bool:
+    """Per shielded label, averaged over its seeds: the shield's intervention rate (of
+    agent-steps) and its mean correction ``||u_safe - u_nominal||`` per agent-step over
+    training, moving averages over ``window`` episodes. Returns whether there was one to draw."""
+    drawn = [r for r in runs if r.config["shield"]["enabled"] and "shield_correction" in r.columns]
+    shielded = sorted({r.label for r in drawn})
+    if not shielded:
+        return False
+    fig = Figure(figsize=(10, 4))
+    rate_ax, correction_ax = fig.subplots(1, 2)
+    for label in shielded:
+        own = [r for r in drawn if r.label == label]
+        n = min(len(r.columns["episode"]) for r in own)
+        env = own[0].config["env"]
+        rate = np.mean([r.columns["shield_interventions"][:n] for r in own], 0)
+        rate = rate / (env["max_steps"] * env["n_agents"])
+        correction = np.mean([r.columns["shield_correction"][:n] for r in own], 0)
+        rate_ax.plot(moving_average(rate, window), label=label)
+        correction_ax.plot(moving_average(correction, window), label=label)
+    rate_ax.set_xlabel("episode"), rate_ax.set_ylabel("interventions per agent-step")
+    correction_ax.set_xlabel("episode")
+    correction_ax.set_ylabel("mean ||u_safe - u_nominal|| per agent-step")
+    rate_ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    return True
 
 
 def all_five_late(runs: list[Run], labels: Iterable[str], last: int = 500) -> str:
@@ -378,6 +412,8 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
             f"{stabilisation_episode(c['smooth'])} | {level:,.0f} |"
         )
     lines += shield_off_table(runs)
+    if shield_use_figure(runs, window, out / "fig8_shield_use.png"):
+        lines += ["", "![Shield use over training](fig8_shield_use.png)"]
     lines += [
         "",
         "Episodes of the last 500 of each run in which Patrolman II checked in at all five "
