@@ -1,6 +1,7 @@
 """train.py end to end through Hydra: metrics, checkpoints, resume, determinism, bad configs."""
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -94,6 +95,32 @@ def test_the_projection_loss_is_part_of_the_update(tmp_path):
         distances = [float(row[-1]) for row in csv.reader(f)]
     # the untrained actor pushes through some barrier rows: its distance to the safe set is > 0
     assert len(distances) == 2 and max(distances) > 0
+
+
+@pytest.mark.slow
+def test_a_short_training_run_learns_to_check_in(tmp_path):
+    # 400 episodes with the projection loss (the fastest learner, README): Patrolman II's
+    # deterministic check-ins per evaluation episode against a random policy's on the same task
+    from safe_marl.envs import PatrolEnv
+    from safe_marl.metrics import episode_stats
+
+    out = run(
+        tmp_path,
+        "+experiment=patrol_cbf",
+        "shield.projection_loss=10",
+        "train.episodes=400",
+        "train.eval_every=0",
+        *EAGER,
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    torch.manual_seed(0)
+    random_policy = PatrolEnv(num_envs=200, seed=0).rollout(100, break_when_any_done=False)
+    random_checkins = float(episode_stats(random_policy, [1])["checkins"].float().mean())
+    assert random_checkins < 0.25  # ~0.1: it reaches the first point by chance
+    # the trained policy: 0.92 here
+    assert summary["final_eval_checkins"] >= 0.5 + random_checkins
+    assert summary["collision_episodes"] == 0
 
 
 @pytest.mark.slow
