@@ -99,6 +99,8 @@ def test_reference_controller_does_the_task_and_the_shield_cost_is_measured():
     free = task_cost(PatrolConfig(), ShieldConfig(enabled=False), "reference", 40, num_envs=40)
     assert free["checkins_per_episode"] > 3 and free["waypoints_per_episode"] > 3
     assert free["intervention_rate"] == 0
+    # an episode with all five check-ins has 5 of them: the share is at most check-ins / 5
+    assert 0 <= 5 * free["all_points_rate"] <= free["checkins_per_episode"]
     shielded = task_cost(PatrolConfig(), ShieldConfig(), "reference", 40, num_envs=40)
     assert shielded["violating_agent_steps"] == 0
     assert 0 < shielded["intervention_rate"] <= 1 and shielded["mean_correction"] > 0

@@ -78,8 +78,8 @@ class MADDPGConfig:
     tau: float = 0.01  # openai/maddpg soft target update
     #: TD targets over this many steps (TorchRL's ``MultiStep`` on each collected batch,
     #: :func:`make_multi_step`); 1 is TD(0). 10 carries the check-in bonus and the progress
-    #: shaping back to the steps that earned them (README, "What each learning setting buys";
-    #: 5 and 10 at 1,500 shielded episodes, seed 0: 1.26 and 2.00 check-ins per evaluation)
+    #: shaping back to the steps that earned them (the ablation in docs/learning.md; 5 and 10
+    #: at 1,500 shielded episodes, seed 0: 1.26 and 2.00 check-ins per evaluation)
     n_steps: int = 10
     batch_size: int = 1024  # openai/maddpg
     buffer_size: int = 1_000_000  # openai/maddpg

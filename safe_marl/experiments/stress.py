@@ -167,7 +167,8 @@ def task_cost(
 ) -> dict:
     """What the shield leaves of the task: ``episodes`` episodes of the nominal ``policy``
     (one of :data:`POLICIES`) through the env, with the targets reached per episode by role
-    (check-ins of Patrolman II, waypoints of Patrolman I), the shield's intervention rate, mean
+    (check-ins of Patrolman II, waypoints of Patrolman I), the share of Patrolman II's episodes
+    that reach every check-in point, the shield's intervention rate, mean
     correction, infeasible and out-of-domain agent-steps, the minimal gap and the violating
     agent-steps."""
     env = make_env(env_cfg, shield_cfg, num_envs, seed)
@@ -181,6 +182,7 @@ def task_cost(
     totals = dict.fromkeys(
         (
             "checkins",
+            "all_points",
             "waypoints",
             "intervened",
             "correction",
@@ -196,6 +198,7 @@ def task_cost(
         nxt = td["next", "agents"]
         reached = nxt["targets_reached"][:, -1, :, 0].float()
         totals["checkins"] += float(reached[:, checkin].sum())
+        totals["all_points"] += float((reached[:, checkin] >= len(env_cfg.checkin_points)).sum())
         totals["waypoints"] += float(reached[:, ~checkin].sum())
         hit = nxt["violation_agent"] | nxt["violation_obstacle"] | nxt["violation_wall"]
         totals["violating"] += int(hit.sum())
@@ -216,6 +219,7 @@ def task_cost(
         episodes=done,
         agent_steps=agent_steps,
         checkins_per_episode=totals["checkins"] / per_role["checkins"],
+        all_points_rate=totals["all_points"] / per_role["checkins"],
         waypoints_per_episode=totals["waypoints"] / per_role["waypoints"],
         intervention_rate=totals["intervened"] / agent_steps,
         mean_correction=totals["correction"] / agent_steps,
@@ -365,8 +369,8 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
     rows = []
     print(
         f"barrier: {barrier}\n{'agents':>6} {'policy':>9} {'shield':>6} {'check-ins':>9} "
-        f"{'waypoints':>9} {'interv.':>7} {'corr.':>6} {'infeas.':>7} {'o.o.d.':>6} "
-        f"{'min gap':>8} {'violating':>9}"
+        f"{'all five':>8} {'waypoints':>9} {'interv.':>7} {'corr.':>6} {'infeas.':>7} "
+        f"{'o.o.d.':>6} {'min gap':>8} {'violating':>9}"
     )
     for n in args.agents:
         for policy in policies:
@@ -380,7 +384,8 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
                 rows.append(r)
                 print(
                     f"{n:>6} {policy:>9} {str(shield):>6} {r['checkins_per_episode']:>9.2f} "
-                    f"{r['waypoints_per_episode']:>9.2f} {r['intervention_rate']:>7.3f} "
+                    f"{r['all_points_rate']:>8.1%} {r['waypoints_per_episode']:>9.2f} "
+                    f"{r['intervention_rate']:>7.3f} "
                     f"{r['mean_correction']:>6.3f} {r['infeasible_steps']:>7} "
                     f"{r['out_of_domain_steps']:>6} {r['min_gap']:>8.4f} "
                     f"{r['violating_agent_steps']:>9}",
