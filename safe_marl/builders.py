@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from tensordict import NestedKey
 from tensordict.nn import TensorDictModule
 from torchrl.envs import Compose, EnvBase, TransformedEnv
@@ -65,3 +67,11 @@ def make_shield_module(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> Tenso
     return make_safety_module(
         make_safety_filter(env_cfg, shield_cfg), **shield_state_keys(env_cfg, shield_cfg)
     )
+
+
+def make_projection_target(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> TensorDictModule:
+    """The safety layer the projection loss measures the actor's distance to: the shield's,
+    with every required distance ``shield_cfg.projection_margin`` larger."""
+    barrier = shield_cfg.barrier
+    tighter = dataclasses.replace(barrier, margin=barrier.margin + shield_cfg.projection_margin)
+    return make_shield_module(env_cfg, dataclasses.replace(shield_cfg, barrier=tighter))

@@ -75,6 +75,10 @@ class ShieldConfig:
     #: distance of its action ``u`` on replayed states to the shield's safe action ``P(u)``
     #: (0: off), so that the actor learns to propose what the shield would let through
     projection_loss: float = 0.0
+    #: extra distance of the projection loss's safe set beyond the shield's (added to the
+    #: barrier's ``margin``): the actor learns to keep this much further from every entity than
+    #: the shield requires, so that small errors of its action leave the shield nothing to do
+    projection_margin: float = 0.0
 
     def __post_init__(self) -> None:
         self.learn_from = choice(LearnFrom, self.learn_from, "shield.learn_from")
@@ -85,6 +89,10 @@ class ShieldConfig:
         if not 0 <= self.projection_loss < float("inf"):
             raise ValueError(
                 f"shield.projection_loss must be finite and >= 0, got {self.projection_loss}"
+            )
+        if not 0 <= self.projection_margin < float("inf"):
+            raise ValueError(
+                f"shield.projection_margin must be finite and >= 0, got {self.projection_margin}"
             )
         if not 0 < self.correction_penalty_power < float("inf"):
             raise ValueError(

@@ -21,7 +21,12 @@ from tqdm import tqdm
 
 from safe_marl.algorithms import make_maddpg
 from safe_marl.algorithms.maddpg import make_multi_step
-from safe_marl.builders import make_env, make_shield_module, shield_state_keys
+from safe_marl.builders import (
+    make_env,
+    make_projection_target,
+    make_shield_module,
+    shield_state_keys,
+)
 from safe_marl.config import Config, ShieldConfig
 from safe_marl.metrics import episode_stats
 
@@ -202,7 +207,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     if cfg.shield.enabled and cfg.shield.differentiable:
         safety = make_shield_module(cfg.env, cfg.shield)
     if cfg.shield.enabled and cfg.shield.projection_loss:
-        projection = (make_shield_module(cfg.env, cfg.shield), cfg.shield.projection_loss)
+        projection = (make_projection_target(cfg.env, cfg.shield), cfg.shield.projection_loss)
     algo = make_maddpg(env, cfg.algorithm, safety, projection)
 
     start_episode, collisions = 0, 0

@@ -5,8 +5,9 @@ from tensordict.nn import TensorDictModule
 from test_configs import composed
 
 from safe_marl.algorithms.maddpg import make_maddpg, make_projection, projection_distance
-from safe_marl.builders import make_env, make_shield_module
+from safe_marl.builders import make_env, make_projection_target, make_shield_module
 from safe_marl.config import ShieldConfig
+from safe_marl.envs import PatrolEnv
 from safe_marl.training import evaluations, penalised
 
 
@@ -70,3 +71,27 @@ def test_the_projection_loss_teaches_the_actor_what_the_shield_lets_through():
         optimiser.step()
         optimiser.zero_grad()
     assert before > 0.5 and float(distance()) < 0.05 * before
+
+
+def test_the_projection_margin_aims_inside_the_shields_safe_set():
+    # agents moving toward the +x wall at full thrust: the shield brakes them; the projection
+    # loss's target with a margin brakes harder, and the shield lets that target through as is
+    cfg = composed(
+        "+experiment=patrol_cbf",
+        "shield.compile=false",
+        "shield.projection_margin=0.02",
+        "env.n_obstacles=0",
+        "env.obstacle_positions=[]",
+    )
+    batch = PatrolEnv(num_envs=32, config=cfg.env, seed=0).reset()
+    batch["agents", "position"][..., 0] = torch.linspace(0.3, 0.7, 32).unsqueeze(-1)
+    batch["agents", "position"][..., 1] = torch.tensor([-0.5, 0.5])
+    batch["agents", "velocity"][..., 0] = 0.5
+    batch["agents", "action"] = torch.tensor([1.0, 0.0]).expand(32, 2, 2).clone()
+    shield = make_shield_module(cfg.env, cfg.shield)
+    own = shield(batch.clone())["agents", "action"]
+    target = make_projection_target(cfg.env, cfg.shield)(batch.clone())["agents", "action"]
+    braked = (own[..., 0] < 1 - 1e-3) & (own[..., 0] > -1 + 1e-3)  # the row binds, unsaturated
+    assert braked.sum() > 10 and (target[..., 0][braked] < own[..., 0][braked] - 1e-3).all()
+    through = shield(batch.clone().set(("agents", "action"), target))
+    assert not through["agents", "shield_intervened"].any()
