@@ -233,6 +233,7 @@ def make_update(
         losses = loss(batch)
         total = losses["loss_actor"] + losses["loss_value"]
         if projection_weight:
+            # the actor's forward once more: DDPGLoss does not return the action it evaluated
             action = policy(batch.select(*policy.in_keys)).get(policy.out_keys[-1])
             distance = projection_distance(action, batch.get(PROJECTED_ACTION))
             losses.set("loss_projection", distance)
