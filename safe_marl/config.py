@@ -86,6 +86,11 @@ class ShieldConfig:
             raise ValueError(
                 f"shield.correction_penalty must be finite and >= 0, got {self.correction_penalty}"
             )
+        unused = [n for n in ("correction_penalty", "projection_loss") if getattr(self, n)]
+        if not self.enabled and unused:
+            raise ValueError(
+                f"shield.{unused[0]} trains against the shield, but shield.enabled=false"
+            )
         if not 0 <= self.projection_loss < float("inf"):
             raise ValueError(
                 f"shield.projection_loss must be finite and >= 0, got {self.projection_loss}"

@@ -55,11 +55,20 @@ def test_the_yaml_groups_hold_no_second_copy_of_the_defaults():
         ("env.d_s=-0.1", "d_s"),
         ("shield.learn_from=foo", "learn_from"),
         ("shield.barrier.gamma=inf", "gamma"),
+        ("shield.projection_loss=-1", "projection_loss"),
+        ("shield.projection_margin=nan", "projection_margin"),
+        ("shield.correction_penalty_power=0", "correction_penalty_power"),
     ],
 )
 def test_invalid_config_fails_fast(override, message):
     with pytest.raises(Exception, match=message):
         composed("+experiment=patrol_cbf", override)
+
+
+@pytest.mark.parametrize("option", ["shield.projection_loss=10", "shield.correction_penalty=10"])
+def test_an_option_that_trains_against_the_shield_is_refused_without_it(option):
+    with pytest.raises(Exception, match=option.split("=")[0]):
+        composed("+experiment=patrol_maddpg", option)
 
 
 def test_a_box_bound_is_refused_for_the_patrol_env():
