@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 
 from safe_marl.builders import make_env
 from safe_marl.config import ShieldConfig
-from safe_marl.controllers import go_to_target, make_go_to_target_policy
+from safe_marl.controllers import around_obstacles, go_to_target, make_go_to_target_policy
 from safe_marl.envs import PatrolConfig
 from safe_marl.experiments.stress import task_cost
 from safe_marl.safety import BarrierConfig
@@ -93,6 +93,38 @@ def test_go_to_target_is_the_clipped_pd_law_and_reads_the_target():
     assert torch.equal(agents["target"][:, 1], checkin_points[0].expand(8, 2))
     expected = go_to_target(agents["position"], agents["velocity"], agents["target"], 4, 3, 1)
     assert torch.equal(agents["action"], expected)
+
+
+def test_around_obstacles_steers_onto_the_tangent_of_the_first_obstacle_in_the_way():
+    p, v = torch.zeros(1, 1, 2), torch.zeros(1, 1, 2)
+    target = torch.tensor([[[2.0, 0.1]]])
+    centres = torch.tensor([[[1.6, 0.0], [1.0, 0.0], [-1.0, 0.0]]])  # ahead, first, behind
+    radius = torch.tensor([[0.3, 0.3, 0.3]])
+    a = around_obstacles(p, v, target, centres, radius, 4.0, 3.0, 100.0)[0, 0]
+    # the tangent from the agent to the disc at distance 1, on the target's (+y) side
+    sin = torch.tensor(0.3)
+    assert torch.allclose(a / a.norm(), torch.stack([(1 - sin**2).sqrt(), sin]), atol=1e-6)
+    assert torch.allclose(a.norm(), 4.0 * target.norm())
+    clear = torch.tensor([[[0.5, 0.1]]])  # the obstacles lie beyond the target or behind
+    assert torch.equal(
+        around_obstacles(p, v, clear, centres, radius, 4.0, 3.0, 1.0),
+        go_to_target(p, v, clear, 4.0, 3.0, 1.0),
+    )
+
+
+def test_stalled_counts_an_agent_the_shield_holds_away_from_its_target():
+    # a check-in point closer to the wall than d_s: reached unshielded, never through the shield
+    cfg = PatrolConfig(
+        n_agents=1,
+        checkin_agents=[0],
+        n_obstacles=0,
+        obstacle_positions=[],
+        checkin_points=[[0.94, 0.0]],
+    )
+    free = task_cost(cfg, ShieldConfig(enabled=False), "reference", 8, num_envs=8)
+    shielded = task_cost(cfg, ShieldConfig(), "reference", 8, num_envs=8)
+    assert free["checkins_per_episode"] >= 1 and free["stalled_rate"] == 0
+    assert shielded["checkins_per_episode"] == 0 and shielded["stalled_rate"] > 0.5
 
 
 def test_reference_controller_does_the_task_and_the_shield_cost_is_measured():

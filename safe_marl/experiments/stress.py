@@ -7,9 +7,11 @@
 Nominal policies (:data:`POLICIES`): ``nearest`` (every agent accelerates at ``a_max`` toward its
 nearest agent or obstacle), ``wall`` (at ``a_max`` toward its nearest wall), ``random`` (uniform
 in the ball), ``random3`` (uniform in the ball of radius ``3 a_max``: the shield and the env bound
-it) and ``reference`` (the go-to-target controller). Layouts are random per episode unless
-``--fixed-obstacles``. Prints one row per setting with violating agent-steps by kind (from raw
-positions), the minimal gap seen and the shield's fallback counts; ``--json`` writes the rows.
+it), ``reference`` (the go-to-target controller) and ``detour`` (the same controller steered along
+the tangent of the first obstacle in its way, :func:`~safe_marl.controllers.around_obstacles`).
+Layouts are random per episode unless ``--fixed-obstacles``. Prints one row per setting with
+violating agent-steps by kind (from raw positions), the minimal gap seen and the shield's
+fallback counts; ``--json`` writes the rows.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from tensordict import TensorDictBase
 
 from safe_marl.builders import make_env
 from safe_marl.config import ShieldConfig
-from safe_marl.controllers import go_to_target
+from safe_marl.controllers import around_obstacles, go_to_target
 from safe_marl.envs import PatrolConfig
 from safe_marl.envs.patrol_task import random_acceleration
 from safe_marl.envs.physics import agent_agent_gaps, agent_obstacle_gaps, wall_gaps
@@ -68,7 +70,11 @@ def random_policy(td: TensorDictBase, a_max: float, generator: torch.Generator) 
     return random_acceleration(generator, p.shape, a_max, p.dtype, p.device)
 
 
-POLICIES = ("reference", "nearest", "wall", "random", "random3")
+POLICIES = ("reference", "detour", "nearest", "wall", "random", "random3")
+#: what ``detour`` keeps beyond ``d_s`` from each obstacle when steering around it
+DETOUR_CLEARANCE = 0.03
+#: an agent slower than this, away from its target, whose action the shield changed, is stalled
+STALL_SPEED = 0.02
 
 
 def nominal_action(
@@ -76,10 +82,22 @@ def nominal_action(
 ) -> torch.Tensor:
     """The nominal action of one of :data:`POLICIES`."""
     a_max = env_cfg.a_max
+    agents = td["agents"]
     if policy == "reference":
-        agents = td["agents"]
         return go_to_target(
             agents["position"], agents["velocity"], agents["target"], 4.0, 3.0, a_max
+        )
+    if policy == "detour":
+        clearance = env_cfg.agent_radius + env_cfg.d_s + DETOUR_CLEARANCE
+        return around_obstacles(
+            agents["position"],
+            agents["velocity"],
+            agents["target"],
+            td["obstacles", "position"],
+            td["obstacles", "radius"] + clearance,
+            4.0,
+            3.0,
+            a_max,
         )
     if policy == "nearest":
         return nearest_entity_policy(td, a_max)
@@ -168,9 +186,10 @@ def task_cost(
     """What the shield leaves of the task: ``episodes`` episodes of the nominal ``policy``
     (one of :data:`POLICIES`) through the env, with the targets reached per episode by role
     (check-ins of Patrolman II, waypoints of Patrolman I), the share of Patrolman II's episodes
-    that reach every check-in point, the shield's intervention rate, mean
-    correction, infeasible and out-of-domain agent-steps, the minimal gap and the violating
-    agent-steps."""
+    that reach every check-in point, the shield's intervention rate, mean correction, stalled
+    agent-steps (slower than :data:`STALL_SPEED`, farther than ``d_c`` from the target, the
+    action changed by the shield: agents held still by the shield, e.g. in a deadlock),
+    infeasible and out-of-domain agent-steps, the minimal gap and the violating agent-steps."""
     env = make_env(env_cfg, shield_cfg, num_envs, seed)
     generator = torch.Generator().manual_seed(seed)
 
@@ -189,6 +208,7 @@ def task_cost(
             "infeasible",
             "out_of_domain",
             "violating",
+            "stalled",
         ),
         0.0,
     )
@@ -206,6 +226,9 @@ def task_cost(
         if shield_cfg.enabled:
             for key in ("intervened", "correction", "infeasible", "out_of_domain"):
                 totals[key] += float(nxt[f"shield_{key}"].float().sum())
+            slow = nxt["velocity"].norm(dim=-1) < STALL_SPEED
+            away = (nxt["target"] - nxt["position"]).norm(dim=-1) > env_cfg.d_c
+            totals["stalled"] += int((slow & away & nxt["shield_intervened"][..., 0]).sum())
         agent_steps += hit.numel()
         done += num_envs
     per_role = {
@@ -223,6 +246,7 @@ def task_cost(
         waypoints_per_episode=totals["waypoints"] / per_role["waypoints"],
         intervention_rate=totals["intervened"] / agent_steps,
         mean_correction=totals["correction"] / agent_steps,
+        stalled_rate=totals["stalled"] / agent_steps,
         infeasible_steps=int(totals["infeasible"]),
         out_of_domain_steps=int(totals["out_of_domain"]),
         violating_agent_steps=int(totals["violating"]),
@@ -369,7 +393,8 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
     rows = []
     print(
         f"barrier: {barrier}\n{'agents':>6} {'policy':>9} {'shield':>6} {'check-ins':>9} "
-        f"{'all five':>8} {'waypoints':>9} {'interv.':>7} {'corr.':>6} {'infeas.':>7} "
+        f"{'all five':>8} {'waypoints':>9} {'interv.':>7} {'corr.':>6} {'stalled':>7} "
+        f"{'infeas.':>7} "
         f"{'o.o.d.':>6} {'min gap':>8} {'violating':>9}"
     )
     for n in args.agents:
@@ -386,7 +411,8 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
                     f"{n:>6} {policy:>9} {str(shield):>6} {r['checkins_per_episode']:>9.2f} "
                     f"{r['all_points_rate']:>8.1%} {r['waypoints_per_episode']:>9.2f} "
                     f"{r['intervention_rate']:>7.3f} "
-                    f"{r['mean_correction']:>6.3f} {r['infeasible_steps']:>7} "
+                    f"{r['mean_correction']:>6.3f} {r['stalled_rate']:>7.3f} "
+                    f"{r['infeasible_steps']:>7} "
                     f"{r['out_of_domain_steps']:>6} {r['min_gap']:>8.4f} "
                     f"{r['violating_agent_steps']:>9}",
                     flush=True,
