@@ -323,6 +323,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--num-envs", type=int, default=512)
     parser.add_argument("--json", help="write the rows to this file")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument("--seed", type=int, default=0, help="layouts, starts and random actions")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -370,7 +371,11 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for gamma, n, fixed, policy, shield in cells:
         steps = args.agent_steps if n < 16 else min(args.agent_steps, args.agent_steps_16)
         r = measure(
-            *stress_configs(n, shield, barrier(gamma), not fixed), policy, steps, args.num_envs
+            *stress_configs(n, shield, barrier(gamma), not fixed),
+            policy,
+            steps,
+            args.num_envs,
+            args.seed,
         )
         r.update(gamma=gamma, layout="fixed" if fixed else "random")
         rows.append(r)
@@ -405,6 +410,7 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
                     ShieldConfig(enabled=shield, barrier=barrier),
                     policy,
                     args.episodes,
+                    seed=args.seed,
                 )
                 rows.append(r)
                 print(
