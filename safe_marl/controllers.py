@@ -56,7 +56,7 @@ def around_obstacles(
     sin = (radius / distance).clamp(max=1.0)
     tangent = (1 - sin**2).sqrt() * e + sin * side
     steered = torch.where(blocked.any(-1, keepdim=True), length * tangent, error)
-    return clip_to_norm(kp * steered - kd * velocity, a_max)
+    return go_to_target(position, velocity, position + steered, kp, kd, a_max)
 
 
 class GoToTarget(nn.Module):

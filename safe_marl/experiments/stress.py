@@ -81,24 +81,14 @@ def nominal_action(
     td: TensorDictBase, policy: str, env_cfg: PatrolConfig, generator: torch.Generator
 ) -> torch.Tensor:
     """The nominal action of one of :data:`POLICIES`."""
-    a_max = env_cfg.a_max
-    agents = td["agents"]
+    a_max, kp, kd = env_cfg.a_max, 4.0, 3.0  # the reference gains
+    state = td["agents", "position"], td["agents", "velocity"], td["agents", "target"]
     if policy == "reference":
-        return go_to_target(
-            agents["position"], agents["velocity"], agents["target"], 4.0, 3.0, a_max
-        )
+        return go_to_target(*state, kp, kd, a_max)
     if policy == "detour":
         clearance = env_cfg.agent_radius + env_cfg.d_s + DETOUR_CLEARANCE
-        return around_obstacles(
-            agents["position"],
-            agents["velocity"],
-            agents["target"],
-            td["obstacles", "position"],
-            td["obstacles", "radius"] + clearance,
-            4.0,
-            3.0,
-            a_max,
-        )
+        obstacles = td["obstacles", "position"], td["obstacles", "radius"] + clearance
+        return around_obstacles(*state, *obstacles, kp, kd, a_max)
     if policy == "nearest":
         return nearest_entity_policy(td, a_max)
     if policy == "wall":
@@ -399,8 +389,7 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
     print(
         f"barrier: {barrier}\n{'agents':>6} {'policy':>9} {'shield':>6} {'check-ins':>9} "
         f"{'all five':>8} {'waypoints':>9} {'interv.':>7} {'corr.':>6} {'stalled':>7} "
-        f"{'infeas.':>7} "
-        f"{'o.o.d.':>6} {'min gap':>8} {'violating':>9}"
+        f"{'infeas.':>7} {'o.o.d.':>6} {'min gap':>8} {'violating':>9}"
     )
     for n in args.agents:
         for policy in policies:
@@ -416,9 +405,8 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
                 print(
                     f"{n:>6} {policy:>9} {str(shield):>6} {r['checkins_per_episode']:>9.2f} "
                     f"{r['all_points_rate']:>8.1%} {r['waypoints_per_episode']:>9.2f} "
-                    f"{r['intervention_rate']:>7.3f} "
-                    f"{r['mean_correction']:>6.3f} {r['stalled_rate']:>7.3f} "
-                    f"{r['infeasible_steps']:>7} "
+                    f"{r['intervention_rate']:>7.3f} {r['mean_correction']:>6.3f} "
+                    f"{r['stalled_rate']:>7.3f} {r['infeasible_steps']:>7} "
                     f"{r['out_of_domain_steps']:>6} {r['min_gap']:>8.4f} "
                     f"{r['violating_agent_steps']:>9}",
                     flush=True,
