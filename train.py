@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from pathlib import Path
 
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
-from safe_marl.config import Config, register_configs, to_config
+from safe_marl.config import Config, register_configs, thread_share, to_config
 
 register_configs()
 log = logging.getLogger(__name__)
@@ -26,7 +27,9 @@ log = logging.getLogger(__name__)
 @hydra.main(config_path="conf", config_name="config", version_base="1.3")
 def main(dict_cfg: DictConfig) -> dict[str, float]:
     cfg: Config = to_config(dict_cfg)  # unknown keys and every dataclass's validation
-    torch.set_num_threads(cfg.threads)
+    jobs = OmegaConf.select(HydraConfig.get(), "launcher.n_jobs", default=1)
+    torch.set_num_threads(thread_share(cfg.threads, jobs, len(os.sched_getaffinity(0))))
+    log.info("torch threads: %d", torch.get_num_threads())
     run_dir = Path(cfg.resume or HydraConfig.get().runtime.output_dir)
     if cfg.task == "evaluate":
         from safe_marl.evaluation import evaluate_run

@@ -173,9 +173,9 @@ class Config:
     task: Task = Task.train
     seed: int = 0
     device: str = "cpu"
-    #: torch intra-op threads; 1 is fastest for these small tensors and lets sweeps run one
-    #: job per core (docs/performance.md)
-    threads: int = 1
+    #: torch intra-op threads, at most this job's share of the cores (:func:`thread_share`): 2
+    #: makes a default run ~30% faster than 1 on 2 cores (docs/performance.md)
+    threads: int = 2
     #: a previous run folder to continue from (its checkpoint; the replay buffer is not saved)
     resume: str | None = None
     env: PatrolConfig = field(default_factory=PatrolConfig)
@@ -187,8 +187,20 @@ class Config:
 
     def __post_init__(self) -> None:
         self.task = choice(Task, self.task, "task")
+        if self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
         if self.task == Task.evaluate and not self.resume:
             raise ValueError("task=evaluate needs resume=<run folder> (the run to evaluate)")
+
+
+def thread_share(threads: int, parallel_jobs: int, cores: int) -> int:
+    """``threads``, at most ``cores // parallel_jobs`` (at least 1): jobs of a parallel sweep
+    (``hydra/launcher=joblib hydra.launcher.n_jobs=2``) would otherwise contend for the cores,
+    which makes each small kernel many times slower. ``parallel_jobs <= 0`` counts as joblib
+    does: ``-1`` all cores, ``-2`` all but one."""
+    if parallel_jobs <= 0:
+        parallel_jobs = max(1, cores + 1 + parallel_jobs)
+    return max(1, min(threads, cores // parallel_jobs))
 
 
 def register_configs() -> None:

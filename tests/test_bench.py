@@ -108,3 +108,20 @@ def test_collection_rows(quick) -> None:
         assert _positive(r["unshielded_frames_per_s"]) and _positive(r["shielded_frames_per_s"])
         ratio = r["shielded_frames_per_s"] / r["unshielded_frames_per_s"]
         assert math.isclose(r["shielded_vs_unshielded"], ratio, rel_tol=1e-9)
+
+
+def test_a_childs_peak_memory_is_its_own_not_its_parents() -> None:
+    import subprocess
+    import sys
+
+    parent = bytearray(600 * 2**20)
+    parent[:: 1 << 12] = b"1" * len(parent[:: 1 << 12])  # resident, as a bench after its runs
+    child = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "x = bytearray(200 * 2**20); x[::4096] = b'1' * len(x[::4096])"
+            "; import time; time.sleep(1)",
+        ]
+    )
+    assert 200 * 1024 < bench._peak_resident_kb(child) < 500 * 1024 and child.returncode == 0

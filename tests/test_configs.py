@@ -8,7 +8,7 @@ from hydra import compose, initialize
 
 from safe_marl.algorithms import make_maddpg
 from safe_marl.builders import make_env, make_shield_module
-from safe_marl.config import Config, register_configs, to_config
+from safe_marl.config import Config, register_configs, thread_share, to_config
 
 CONF = Path(__file__).resolve().parents[1] / "conf"
 register_configs()
@@ -58,6 +58,7 @@ def test_the_yaml_groups_hold_no_second_copy_of_the_defaults():
         ("shield.projection_loss=-1", "projection_loss"),
         ("shield.projection_margin=nan", "projection_margin"),
         ("shield.correction_penalty_power=0", "correction_penalty_power"),
+        ("threads=0", "threads"),
     ],
 )
 def test_invalid_config_fails_fast(override, message):
@@ -75,3 +76,19 @@ def test_a_box_bound_is_refused_for_the_patrol_env():
     cfg = composed("+experiment=patrol_cbf", "shield.bound=box")
     with pytest.raises(ValueError, match="shield.bound"):
         make_env(cfg.env, cfg.shield, 2, 0)
+
+
+@pytest.mark.parametrize(
+    "threads, jobs, cores, share",
+    [
+        (2, 1, 2, 2),
+        (2, 2, 2, 1),
+        (4, 1, 2, 2),
+        (2, 3, 2, 1),
+        (8, -1, 8, 1),
+        (8, -2, 8, 1),
+        (4, 2, 8, 4),
+    ],
+)
+def test_parallel_jobs_share_the_cores_instead_of_contending(threads, jobs, cores, share):
+    assert thread_share(threads, jobs, cores) == share

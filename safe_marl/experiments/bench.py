@@ -475,7 +475,8 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
                     stdout=subprocess.DEVNULL,
                     stderr=subprocess.DEVNULL,
                 )
-                _, status, usage = os.wait4(child.pid, 0)  # this child's own peak memory
+                peak_kb = _peak_resident_kb(child)
+                status = child.returncode
                 wall = time.perf_counter() - start
             if status:
                 raise RuntimeError(f"train.py +experiment={experiment} failed ({status})")
@@ -486,10 +487,26 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
                     episodes=episodes,
                     wall_s=wall,
                     s_per_episode=wall / episodes,
-                    peak_rss_mb=usage.ru_maxrss / 1024,
+                    peak_rss_mb=peak_kb / 1024,
                 )
             )
     return out
+
+
+def _peak_resident_kb(child: subprocess.Popen, every_s: float = 0.2) -> int:
+    """The child's peak resident memory, from its ``VmHWM``, read until it exits. ``getrusage``
+    would not do: a child's ``ru_maxrss`` starts at its parent's resident size at the fork."""
+    peak = 0
+    status = Path(f"/proc/{child.pid}/status")
+    while child.poll() is None:
+        try:
+            lines = status.read_text().splitlines()
+        except OSError:  # exited between the poll and the read
+            break
+        peak = max([peak, *(int(x.split()[1]) for x in lines if x.startswith("VmHWM:"))])
+        time.sleep(every_s)
+    child.wait()
+    return peak
 
 
 def alternating_medians(fns: dict[str, Callable[[], object]], calls: int) -> dict[str, float]:
@@ -695,7 +712,9 @@ def main(argv: list[str] | None = None) -> dict:
         "--merge", action="store_true", help="keep the other parts of an existing --out file"
     )
     parser.add_argument("--out", default="outputs/bench/bench.json")
-    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument(
+        "--threads", type=int, default=Config.threads, help="torch intra-op threads (training's)"
+    )
     parser.add_argument(
         "--rows",
         type=int,

@@ -174,9 +174,11 @@ class CBFSafetyFilter(nn.Module):
             if self.compile
             else (_searched_instances, _agent_outputs)
         )
-        prepared, weight, out_of_domain, degenerate, solution, fix = searched(
-            action.reshape(envs, n, d), state, self, dtype, self.compile
+        prepared, weight, out_of_domain, degenerate, solution, fix, result = searched(
+            action.reshape(envs, n, d), state, self, dtype, self.compile, tuple(batch)
         )
+        if not fix.any():  # the usual step: the pass's outputs are final
+            return result
         k_lin = len(weight)
         solution = repaired(solution, prepared, fix, k_lin, weight, compile=self.compile)
         return outputs(solution, prepared, k_lin, degenerate, out_of_domain, tuple(batch), dtype)
@@ -217,17 +219,25 @@ def _agent_outputs(
 
 
 def _searched_instances(
-    action: Tensor, state: SafetyState, shield: CBFSafetyFilter, dtype: torch.dtype, compile: bool
-) -> tuple[tuple[Tensor, ...], Tensor, Tensor, Tensor, list[Tensor], Tensor]:
+    action: Tensor,
+    state: SafetyState,
+    shield: CBFSafetyFilter,
+    dtype: torch.dtype,
+    compile: bool,
+    batch: tuple[int, ...],
+) -> tuple[tuple[Tensor, ...], Tensor, Tensor, Tensor, list[Tensor], Tensor, tuple[Tensor, ...]]:
     """:func:`_prepared_instances` and the solver's pass over them
     (:func:`~safe_marl.safety.qp.solver.batch_pass`, its search unrolled when ``compile``d and
-    small): the solution's fields and the instances to solve again
-    (:func:`~safe_marl.safety.qp.solver.to_repair`). One graph under ``compile``."""
+    small): the solution's fields, the instances to solve again
+    (:func:`~safe_marl.safety.qp.solver.to_repair`) and :func:`_agent_outputs` of the pass,
+    final when there are none. One graph under ``compile``."""
     prepared, weight, out_of_domain, degenerate = _prepared_instances(action, state, shield, dtype)
-    unroll = compile and unrolls(len(weight), action.shape[-1], shield.bound)
+    k_lin = len(weight)
+    unroll = compile and unrolls(k_lin, action.shape[-1], shield.bound)
     *solution, repair = batch_pass(*prepared, unroll=unroll)
-    fix = to_repair(solution[0], repair, prepared, len(weight), degenerate)
-    return prepared, weight, out_of_domain, degenerate, solution, fix
+    fix = to_repair(solution[0], repair, prepared, k_lin, degenerate)
+    result = _agent_outputs(solution, prepared, k_lin, degenerate, out_of_domain, batch, dtype)
+    return prepared, weight, out_of_domain, degenerate, solution, fix, result
 
 
 def _prepared_instances(
