@@ -28,7 +28,8 @@ log = logging.getLogger(__name__)
 def main(dict_cfg: DictConfig) -> dict[str, float]:
     cfg: Config = to_config(dict_cfg)  # unknown keys and every dataclass's validation
     jobs = OmegaConf.select(HydraConfig.get(), "launcher.n_jobs", default=1)
-    torch.set_num_threads(thread_share(cfg.threads, jobs, len(os.sched_getaffinity(0))))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    torch.set_num_threads(thread_share(cfg.threads, jobs, cores or 1))
     log.info("torch threads: %d", torch.get_num_threads())
     run_dir = Path(cfg.resume or HydraConfig.get().runtime.output_dir)
     if cfg.task == "evaluate":
