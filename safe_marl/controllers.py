@@ -34,6 +34,8 @@ def around_obstacles(
     ``position``, ``velocity``, ``target`` ``[*B, n, d]``; ``obstacle_position`` ``[*B, m, d]``;
     ``obstacle_radius`` ``[*B, m]``, the distance the agent's centre must keep from each centre.
     """
+    if obstacle_position.shape[-2] == 0:  # nothing to go around
+        return go_to_target(position, velocity, target, kp, kd, a_max)
     error = target - position
     length = error.norm(dim=-1, keepdim=True)
     heading = error / length.clamp_min(1e-12)

@@ -110,6 +110,11 @@ def test_around_obstacles_steers_onto_the_tangent_of_the_first_obstacle_in_the_w
         around_obstacles(p, v, clear, centres, radius, 4.0, 3.0, 1.0),
         go_to_target(p, v, clear, 4.0, 3.0, 1.0),
     )
+    none = torch.zeros(1, 0, 2), torch.zeros(1, 0)  # an env without obstacles
+    assert torch.equal(
+        around_obstacles(p, v, target, *none, 4.0, 3.0, 1.0),
+        go_to_target(p, v, target, 4.0, 3.0, 1.0),
+    )
 
 
 def test_stalled_counts_an_agent_the_shield_holds_away_from_its_target():
