@@ -125,3 +125,11 @@ def test_a_childs_peak_memory_is_its_own_not_its_parents() -> None:
         ]
     )
     assert 200 * 1024 < bench._peak_resident_kb(child) < 500 * 1024 and child.returncode == 0
+
+
+def test_a_childs_peak_memory_is_unknown_without_a_proc_file_system(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(0.5)"])
+    assert bench._peak_resident_kb(child, proc=tmp_path) is None and child.returncode == 0

@@ -487,23 +487,28 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
                     episodes=episodes,
                     wall_s=wall,
                     s_per_episode=wall / episodes,
-                    peak_rss_mb=peak_kb / 1024,
+                    peak_rss_mb=None if peak_kb is None else peak_kb / 1024,
                 )
             )
     return out
 
 
-def _peak_resident_kb(child: subprocess.Popen, every_s: float = 0.2) -> int:
-    """The child's peak resident memory, from its ``VmHWM``, read until it exits. ``getrusage``
-    would not do: a child's ``ru_maxrss`` starts at its parent's resident size at the fork."""
-    peak = 0
-    status = Path(f"/proc/{child.pid}/status")
+def _peak_resident_kb(
+    child: subprocess.Popen, every_s: float = 0.2, proc: Path = Path("/proc")
+) -> int | None:
+    """The child's peak resident memory, from its ``VmHWM``, read until it exits; ``None`` where
+    there is no ``proc`` file system to read it from (the table then leaves it blank).
+    ``getrusage`` would not do: a child's ``ru_maxrss`` starts at its parent's resident size at
+    the fork."""
+    peak = None
+    status = proc / str(child.pid) / "status"
     while child.poll() is None:
         try:
             lines = status.read_text().splitlines()
-        except OSError:  # exited between the poll and the read
+        except OSError:  # no proc file system, or exited between the poll and the read
             break
-        peak = max([peak, *(int(x.split()[1]) for x in lines if x.startswith("VmHWM:"))])
+        peaks = [int(x.split()[1]) for x in lines if x.startswith("VmHWM:")]
+        peak = max([peak or 0, *peaks]) if peaks else peak
         time.sleep(every_s)
     child.wait()
     return peak
