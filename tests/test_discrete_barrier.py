@@ -1,10 +1,13 @@
 """The exact discrete-time braking barrier (``barrier="discrete"``) and the reference controller."""
 
+import math
+
 import torch
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from safe_marl.builders import make_env
+from safe_marl.components import dot
 from safe_marl.config import ShieldConfig
 from safe_marl.controllers import around_obstacles, go_to_target, make_go_to_target_policy
 from safe_marl.envs import PatrolConfig
@@ -191,3 +194,44 @@ def test_shielded_pair_stays_apart_from_any_invariant_state(x, nominal, decay):
     assert not infeasible.any()
     p1 = p + v * dt + safe * dt**2 / 2
     assert (p1[0, 0] - p1[0, 1]).norm() - 2 * r > d_s
+
+
+def test_the_wedge_row_brakes_before_the_apex_of_two_rows_more_than_90_degrees_apart():
+    """A wall below (plane 0.1 away) and an entity at 120 degrees from it (plane 0.2 away)
+    meet at the apex (0.2887, -0.1); toward a corner (90 degrees) there is no wedge row."""
+    from safe_marl.safety.barriers import discrete_wedge_barrier
+
+    below, oblique = torch.tensor([0.0, -1.0]), torch.tensor([math.cos(math.pi / 6), 0.5])
+    velocity, beta = torch.tensor([[1.0], [-0.2]]), torch.tensor(BETA)
+
+    def wedge(second: torch.Tensor, plane: float) -> tuple[torch.Tensor, torch.Tensor]:
+        rows = torch.stack([below, second], 1).unsqueeze(-1)  # [d, K = 2, 1]
+        planes = torch.tensor([[0.1], [plane]])
+        return discrete_wedge_barrier(rows, planes, velocity, beta, DT)
+
+    row, rhs = wedge(oblique, 0.2)
+    apex = torch.tensor([0.2 / math.cos(math.pi / 6) + 0.1 * math.tan(math.pi / 6), -0.1])
+    assert torch.allclose(row[:, 0, 0], apex / apex.norm(), atol=1e-6)
+    rate = -dot(apex / apex.norm(), velocity[:, 0])
+    assert torch.allclose(rhs[0, 0], -braking_bound(apex.norm(), rate, beta, DT), atol=1e-6)
+    row, rhs = wedge(torch.tensor([1.0, 0.0]), 0.2)
+    assert (row == 0).all() and (rhs == 1).all()
+
+
+def test_wedge_rows_keep_squeezes_feasible():
+    """Six agents at full random thrust (up to 3 a_max) without decay, random obstacles: the
+    wedge rows keep most squeezes from forming (101 infeasible agent-steps without, 28 with)."""
+    from safe_marl.experiments.stress import measure, stress_configs
+
+    infeasible = {}
+    for wedge_rows in (False, True):
+        env, shield = stress_configs(6, True, BarrierConfig(gamma=1.0, wedge_rows=wedge_rows))
+        infeasible[wedge_rows] = measure(env, shield, "random3", 100_000, 128)["infeasible_steps"]
+    assert infeasible[True] < infeasible[False] / 2
+
+
+def test_wedge_rows_need_the_discrete_barrier():
+    import pytest
+
+    with pytest.raises(ValueError, match="wedge_rows needs barrier='discrete'"):
+        BarrierConfig(barrier="inverse", gamma=1.0, wedge_rows=True)

@@ -161,6 +161,50 @@ def discrete_wall_barrier(
     )
 
 
+def discrete_wedge_barrier(
+    rows: Tensor,
+    planes: Tensor,
+    velocity: Tensor,
+    braking: Tensor,
+    dt: float,
+    decay: float = 1.0,
+    decay_distance: float = math.inf,
+) -> tuple[Tensor, Tensor]:
+    """An agent's wedge row (ours): braking before the apex of two rows more than 90 degrees apart.
+
+    ``rows`` ``[d, K, ...]`` are the agent's unit rows (toward each entity; 0 for a row not
+    seen) and ``planes`` ``[K, ...]`` how far along each the agent may still go (the gap its
+    :func:`braking_bound` keeps; ``inf`` for a row not seen). Two rows asking for braking ``beta``
+    along directions at an angle ``theta`` need ``||a|| >= beta / cos(theta / 2)``, more than
+    ``a_max`` for ``beta = a_max / 2`` beyond 120 degrees: an agent running into the wedge they
+    form (a wall and a neighbour or an obstacle near it) finds them infeasible together. For
+    every two rows more than 90 degrees apart, their planes ``r_i . x = g_i`` meet in an apex
+    (for ``d = 3`` a line; its point nearest the agent): ``x = c_i r_i + c_j r_j`` with
+    ``c_i = (g_i - cos g_j) / (1 - cos^2)``. The wedge row is :func:`braking_bound` toward the
+    nearest apex point, the most demanding of all pairs: the agent brakes before it gets there.
+    Not needed for the step's safety (the entities' rows are), the fallback relaxes it as much
+    as a neighbour's row. Returns ``(row, rhs)`` ``[d, 1, ...]``, ``[1, ...]``; ``0 a <= 1``
+    where no two seen rows are more than 90 degrees apart.
+    """
+    r_i, r_j = rows.unsqueeze(2), rows.unsqueeze(1)  # [d, K, K, ...]
+    g_i, g_j = planes.unsqueeze(1), planes.unsqueeze(0)
+    cos = dot(r_i, r_j)
+    sin2 = 1 - cos**2
+    pair = (cos < 0) & (sin2 > 1e-9) & (g_i >= 0) & (g_j >= 0) & (g_i < math.inf) & (g_j < math.inf)
+    g_i, g_j, sin2 = (torch.where(pair, x, 1.0) for x in (g_i, g_j, sin2))
+    apex = ((g_i - cos * g_j) / sin2) * r_i + ((g_j - cos * g_i) / sin2) * r_j  # [d, K, K, ...]
+    distance = norm(apex)
+    away = -apex / distance.clamp_min(1e-12)  # from the apex toward the agent
+    need = braking_bound(
+        distance, dot(away, velocity.unsqueeze(1).unsqueeze(1)), braking, dt, decay, decay_distance
+    )
+    need = torch.where(pair, need, -math.inf).flatten(0, 1)
+    top, index = need.max(0, keepdim=True)
+    row = torch.stack([-a.flatten(0, 1).gather(0, index) for a in away])
+    some = top > -math.inf
+    return torch.where(some, row, 0.0), torch.where(some, -top, 1.0)
+
+
 def pair_barrier(
     dp: Tensor,
     dv: Tensor,

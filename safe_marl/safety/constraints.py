@@ -27,6 +27,7 @@ from safe_marl.checks import choice, require_finite
 from safe_marl.components import dot, from_components, norm, off_diagonal, to_components
 from safe_marl.safety.barriers import (
     discrete_shared_barrier,
+    discrete_wedge_barrier,
     noncooperative_barrier,
     pair_barrier,
     wall_barrier,
@@ -85,6 +86,10 @@ class BarrierConfig:
             they are predicted forward at constant velocity by this much.
         neighbour_margin: extra distance added to ``D`` of agent-agent rows only, to absorb
             the error of that prediction (docs/beyond.md).
+        wedge_rows: ``"discrete"`` adds to every agent's rows the wedge row of
+            :func:`~safe_marl.safety.barriers.discrete_wedge_barrier`: braking before the apex
+            of any two rows more than 90 degrees apart, where the two could not both get their
+            braking (squeezes); the fallback relaxes it as much as a neighbour's row.
         fallback_weight: when an agent's rows are infeasible, the least-violation fallback
             relaxes the rows against obstacles, walls and non-cooperative agents by this
             fraction of the slack it gives the cooperative neighbours' rows (whose other half
@@ -105,6 +110,7 @@ class BarrierConfig:
     neighbour_lag: float = 0.0
     neighbour_margin: float = 0.0
     fallback_weight: float = 0.1
+    wedge_rows: bool = False
 
     def __post_init__(self) -> None:
         require_finite(self, allow_inf=("sensing_radius", "decay_distance"))
@@ -120,6 +126,8 @@ class BarrierConfig:
             raise ValueError(
                 f"gamma is the decay in (0, 1] for barrier='discrete', got {self.gamma}"
             )
+        if self.wedge_rows and self.barrier != "discrete":
+            raise ValueError(f"wedge_rows needs barrier='discrete', got {self.barrier!r}")
         if not self.decay_distance > 0:
             raise ValueError(f"decay_distance must be > 0, got {self.decay_distance}")
         if not 0 < self.dt < float("inf"):
@@ -306,6 +314,11 @@ def component_rows(
         return ~noncooperative if near is None else near & ~noncooperative
 
     rows, rhs, weights, gaps, out = [], [], [], [], position.new_zeros(n, *batch)
+    planes = []  # how far along each row the agent may go (inf: not seen), for wedge_rows
+
+    def keep_plane(value: Tensor, visible: Tensor | None) -> None:
+        if cfg.wedge_rows:
+            planes.append(value if visible is None else torch.where(visible, value, math.inf))
 
     if n > 1:
         p_nb = position if state.neighbour_position is None else state.neighbour_position
@@ -315,7 +328,7 @@ def component_rows(
         dv = velocity.unsqueeze(1) - _neighbour_slots(v_nb)
         distance = full.new_tensor(2 * agent_radius + cfg.d_s + cfg.margin + cfg.neighbour_margin)
         if cfg.cooperation == "split" and cfg.barrier == "discrete":
-            row, b, _, ok = discrete_shared_barrier(
+            row, b, ahead, ok = discrete_shared_barrier(
                 dp,
                 velocity.unsqueeze(1),
                 _neighbour_slots(v_nb),
@@ -326,7 +339,7 @@ def component_rows(
                 cfg.decay_distance,
             )
         else:
-            row, b, _, ok = pair_barrier(
+            row, b, ahead, ok = pair_barrier(
                 dp, dv, distance, 2 * braking, cfg.gamma, cfg.barrier, cfg.dt, cfg.decay_distance
             )
         if cfg.cooperation == "split" and cfg.barrier != "discrete":
@@ -337,7 +350,7 @@ def component_rows(
             b = b + (row * _neighbour_slots(state.neighbour_acceleration)).sum(0)
         weight = torch.ones_like(b)
         if noncooperative is not None and bool(noncooperative.any()):
-            _, b_nc, _, ok_nc = noncooperative_barrier(
+            _, b_nc, ahead_nc, ok_nc = noncooperative_barrier(
                 dp,
                 dv,
                 distance,
@@ -350,8 +363,10 @@ def component_rows(
             )
             other_nc = _neighbour_slots(noncooperative.unsqueeze(0))[0]
             b, ok = torch.where(other_nc, b_nc, b), torch.where(other_nc, ok_nc, ok)
+            ahead = torch.where(other_nc, ahead_nc, ahead)
             weight = torch.where(other_nc, cfg.fallback_weight, weight)
         gap = norm(dp) - 2 * agent_radius
+        keep_plane(ahead, seen(gap))
         row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), weights.append(weight), gaps.append(gap)
         out = torch.maximum(out, group_out)
@@ -360,7 +375,7 @@ def component_rows(
         dp = position.unsqueeze(1) - state.obstacle_position.unsqueeze(2)  # [d, m, n, *B]
         radius = state.obstacle_radius.unsqueeze(1)
         dv = velocity.unsqueeze(1).expand_as(dp)
-        row, b, _, ok = pair_barrier(
+        row, b, ahead, ok = pair_barrier(
             dp,
             dv,
             agent_radius + radius + cfg.d_s + cfg.margin,
@@ -371,6 +386,7 @@ def component_rows(
             cfg.decay_distance,
         )
         gap = norm(dp) - agent_radius - radius
+        keep_plane(ahead, seen(gap))
         row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), gaps.append(gap)
         weights.append(torch.full_like(b, cfg.fallback_weight))
@@ -387,12 +403,13 @@ def component_rows(
         )
         rows = [torch.cat(rows, 1).gather(1, nearest.unsqueeze(0).expand(d, *nearest.shape))]
         rhs, weights = ([torch.cat(x).gather(0, nearest)] for x in (rhs, weights))
+        planes = [torch.cat(planes).gather(0, nearest)] if planes else planes
 
     if arena_half_size is not None:
         eye = torch.eye(d, dtype=position.dtype, device=position.device)
         normal = torch.cat([eye, -eye], 1).view(d, 2 * d, *[1] * (1 + len(batch)))
         gap = torch.cat([arena_half_size - position, arena_half_size + position]) - agent_radius
-        row, b, _, ok = wall_barrier(
+        row, b, ahead, ok = wall_barrier(
             normal,
             gap,
             velocity.unsqueeze(1),
@@ -403,9 +420,22 @@ def component_rows(
             cfg.dt,
             cfg.decay_distance,
         )
+        keep_plane(ahead, seen(gap))
         row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
         rows.append(row), rhs.append(b), weights.append(torch.full_like(b, cfg.fallback_weight))
         out = torch.maximum(out, group_out)
+
+    if cfg.wedge_rows and rows:
+        row, b = discrete_wedge_barrier(
+            torch.cat(rows, 1),
+            torch.cat(planes),
+            velocity,
+            braking,
+            cfg.dt,
+            cfg.gamma,
+            cfg.decay_distance,
+        )
+        rows.append(row), rhs.append(b), weights.append(torch.ones_like(b))
 
     if not rows:
         return (
