@@ -224,9 +224,10 @@ def collision_rows(
         agents and obstacles, nearest first, then walls; with ``wedge_rows`` the wedge row last;
         rows not seen are ``0 a <= 1``), ``weight`` ``[*B, n, K]`` each row's relaxation weight
         in the least-violation fallback (1 against a cooperative neighbour, who relaxes the
-        other half, and for the wedge row, else ``fallback_weight``) and ``out_of_domain`` ``[*B, n]``: some seen entity is already
-        closer than the barrier's domain allows; its row then demands full acceleration away
-        from it (``row . a <= -a_max`` along the separating direction).
+        other half, and for the wedge row, else ``fallback_weight``) and ``out_of_domain``
+        ``[*B, n]``: some seen entity is already closer than the barrier's domain allows; its
+        row then demands full acceleration away from it (``row . a <= -a_max`` along the
+        separating direction).
     """
 
     state = SafetyState(
