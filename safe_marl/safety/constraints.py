@@ -367,8 +367,9 @@ def component_rows(
             ahead = torch.where(other_nc, ahead_nc, ahead)
             weight = torch.where(other_nc, cfg.fallback_weight, weight)
         gap = norm(dp) - 2 * agent_radius
-        keep_plane(ahead, seen(gap))
-        row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
+        visible = seen(gap)
+        keep_plane(ahead, visible)
+        row, b, group_out = _as_qp_rows(row, b, ok, visible, full)
         rows.append(row), rhs.append(b), weights.append(weight), gaps.append(gap)
         out = torch.maximum(out, group_out)
 
@@ -387,8 +388,9 @@ def component_rows(
             cfg.decay_distance,
         )
         gap = norm(dp) - agent_radius - radius
-        keep_plane(ahead, seen(gap))
-        row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
+        visible = seen(gap)
+        keep_plane(ahead, visible)
+        row, b, group_out = _as_qp_rows(row, b, ok, visible, full)
         rows.append(row), rhs.append(b), gaps.append(gap)
         weights.append(torch.full_like(b, cfg.fallback_weight))
         out = torch.maximum(out, group_out)
@@ -421,8 +423,9 @@ def component_rows(
             cfg.dt,
             cfg.decay_distance,
         )
-        keep_plane(ahead, seen(gap))
-        row, b, group_out = _as_qp_rows(row, b, ok, seen(gap), full)
+        visible = seen(gap)
+        keep_plane(ahead, visible)
+        row, b, group_out = _as_qp_rows(row, b, ok, visible, full)
         rows.append(row), rhs.append(b), weights.append(torch.full_like(b, cfg.fallback_weight))
         out = torch.maximum(out, group_out)
 
