@@ -221,15 +221,17 @@ def make_update(
     max_grad_norm: float,
     policy: TensorDictModuleBase | None = None,
     projection_weight: float = 0.0,
+    compile_options: dict | None = None,
 ) -> Callable[[TensorDictBase], TensorDictBase]:
     """One gradient step of actor and critic (one backward through both losses, clipped
     jointly), the optimiser step and the soft target update. With ``projection_weight``, the
     actor's loss adds that times :func:`projection_distance` of ``policy``'s action to the
-    batch's ``PROJECTED_ACTION``."""
+    batch's ``PROJECTED_ACTION``. With ``compile_options``, the losses and the step are each
+    one ``torch.compile`` call, and the backward runs between them."""
     parameters = list(loss.parameters())
     kept = ["loss_actor", "loss_value"] + (["loss_projection"] if projection_weight else [])
 
-    def update(batch: TensorDictBase) -> TensorDictBase:
+    def objective(batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
         losses = loss(batch)
         total = losses["loss_actor"] + losses["loss_value"]
         if projection_weight:
@@ -238,12 +240,25 @@ def make_update(
             distance = projection_distance(action, batch.get(PROJECTED_ACTION))
             losses.set("loss_projection", distance)
             total = total + projection_weight * distance
-        total.backward()
+        return total, losses.select(*kept)
+
+    def step() -> None:
         torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
         optimiser.step()
         optimiser.zero_grad()
         target_updater.step()
-        return losses.select(*kept).detach()
+
+    if compile_options is not None:
+        # compiled apart: a backward inside one compiled function is a graph break, at which
+        # dynamo traces everything before it a second time
+        objective = torch.compile(objective, options=compile_options)
+        step = torch.compile(step, options=compile_options)
+
+    def update(batch: TensorDictBase) -> TensorDictBase:
+        total, losses = objective(batch)
+        total.backward()
+        step()
+        return losses.detach()
 
     return update
 
@@ -357,20 +372,24 @@ def make_maddpg(
     # foreach: one kernel per step for all parameters instead of one per parameter
     optimiser = torch.optim.Adam(loss.parameters(), cfg.lr, foreach=True)
     weight = 0.0 if projection is None else projection[1]
-    update = make_update(loss, optimiser, target_updater, cfg.max_grad_norm, policy, weight)
     if cfg.compile and safety_module is not None:
         raise ValueError(
             "algorithm.compile=true cannot compile the update through the differentiable "
             "shield (shield.differentiable=true); set algorithm.compile=false"
         )
-    if cfg.compile:
-        update = torch.compile(
-            update,
-            options={
-                # tanh as 2 / (1 + exp(-2x)) - 1: inductor's CPU tanh is several times slower
-                "cpp.use_decompose_tanh": True,
-                "guard_filter_fn": _identity_and_tensor_guards,
-            },
-        )
+    options = {
+        # tanh as 2 / (1 + exp(-2x)) - 1: inductor's CPU tanh is several times slower
+        "cpp.use_decompose_tanh": True,
+        "guard_filter_fn": _identity_and_tensor_guards,
+    }
+    update = make_update(
+        loss,
+        optimiser,
+        target_updater,
+        cfg.max_grad_norm,
+        policy,
+        weight,
+        options if cfg.compile else None,
+    )
     projected = None if projection is None else make_projection(policy, projection[0])
     return MADDPG(policy, explore, loss, target_updater, optimiser, update, projected)
