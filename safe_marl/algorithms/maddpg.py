@@ -7,6 +7,7 @@ TD target).
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -242,10 +243,16 @@ def make_update(
             total = total + projection_weight * distance
         return total, losses.select(*kept)
 
+    # the optimiser's own step: its wrappers (step hooks, which this optimiser has none of, and
+    # the grad mode) break a compiled graph three times; no_grad sets the grad mode instead
+    optimiser_step = inspect.unwrap(type(optimiser).step)
+
     def step() -> None:
         torch.nn.utils.clip_grad_norm_(parameters, max_grad_norm)
-        optimiser.step()
-        optimiser.zero_grad()
+        with torch.no_grad():
+            optimiser_step(optimiser)
+        for parameter in parameters:  # zero_grad(), which dynamo does not trace
+            parameter.grad = None
         target_updater.step()
 
     if compile_options is not None:
