@@ -8,6 +8,7 @@ TD target).
 from __future__ import annotations
 
 import inspect
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
@@ -267,7 +268,21 @@ def make_update(
         step()
         return losses.detach()
 
-    return update
+    if compile_options is None:
+        return update
+    calls: Counter[tuple] = Counter()
+
+    def compiled_update(batch: TensorDictBase) -> TensorDictBase:
+        # two calls compile every graph of a batch size and grad mode; from then on nothing the
+        # guards check changes (the update's tensors are its own, its batches one layout), so
+        # they are skipped (~10% of an update); a graph that is still missing raises
+        signature = (batch.batch_size, torch.is_grad_enabled())
+        with torch.compiler.set_stance(skip_guard_eval_unsafe=calls[signature] >= 2):
+            losses = update(batch)
+        calls[signature] += 1
+        return losses
+
+    return compiled_update
 
 
 def _network(
