@@ -10,6 +10,7 @@ from __future__ import annotations
 import inspect
 from collections import Counter
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -275,9 +276,10 @@ def make_update(
     def compiled_update(batch: TensorDictBase) -> TensorDictBase:
         # two calls compile every graph of a batch size and grad mode; from then on nothing the
         # guards check changes (the update's tensors are its own, its batches one layout), so
-        # they are skipped (~10% of an update); a graph that is still missing raises
+        # they are skipped (4-5% of an update); a graph that is still missing raises
         signature = (batch.batch_size, torch.is_grad_enabled())
-        with torch.compiler.set_stance(skip_guard_eval_unsafe=calls[signature] >= 2):
+        warm = calls[signature] >= 2
+        with torch.compiler.set_stance(skip_guard_eval_unsafe=True) if warm else nullcontext():
             losses = update(batch)
         calls[signature] += 1
         return losses
