@@ -82,7 +82,10 @@ def test_learn_takes_one_optimiser_step_per_update_and_moves_the_targets(env_and
 def test_the_compiled_update_follows_the_eager_one(env_and_data):
     env, data = env_and_data
     g = torch.Generator().manual_seed(0)
-    batches = [data[torch.randint(len(data), (64,), generator=g)] for _ in range(20)]
+    # a second batch size midway: the compiled update skips its guards only for sizes it has
+    # compiled for, so each size must reach its own graphs
+    sizes = [64] * 10 + [48] * 5 + [64] * 5
+    batches = [data[torch.randint(len(data), (size,), generator=g)] for size in sizes]
     params = {}
     torch.manual_seed(1)  # another compiled MADDPG first: its compiled update is not this one's
     other = make_maddpg(env, dataclasses.replace(MADDPGConfig(), compile=True))
