@@ -67,7 +67,7 @@ class MADDPGConfig:
     #: ``batched``: :class:`~safe_marl.algorithms.networks.BatchedMLP`; ``multiagent_mlp``:
     #: TorchRL's ``MultiAgentMLP`` (the same networks, vmapped; used with share_parameters)
     networks: Networks = Networks.batched
-    #: run the update through torch.compile (compiles for ~15 s, then ~1.6x the eager rate)
+    #: run the update through torch.compile (compiles for ~15 s, then ~2x the eager rate)
     compile: bool = False
     hidden: int = 64  # openai/maddpg: 2 layers of 64 units
     depth: int = 2
@@ -230,7 +230,8 @@ def make_update(
     jointly), the optimiser step and the soft target update. With ``projection_weight``, the
     actor's loss adds that times :func:`projection_distance` of ``policy``'s action to the
     batch's ``PROJECTED_ACTION``. With ``compile_options``, the losses and the step are each
-    one ``torch.compile`` call, and the backward runs between them."""
+    one ``torch.compile`` call, and the backward runs between them; from the third call with a
+    batch size, dynamo's guards are skipped."""
     parameters = list(loss.parameters())
     kept = ["loss_actor", "loss_value"] + (["loss_projection"] if projection_weight else [])
 
