@@ -246,8 +246,8 @@ def make_update(
             total = total + projection_weight * distance
         return total, losses.select(*kept)
 
-    # the optimiser's own step: its wrappers (step hooks, which this optimiser has none of, and
-    # the grad mode) break a compiled graph three times; no_grad sets the grad mode instead
+    # the optimiser's own step: its wrappers run step hooks (this optimiser has none) and switch
+    # the grad mode between graph breaks, which split a compiled step; no_grad switches it here
     optimiser_step = inspect.unwrap(type(optimiser).step)
 
     def step() -> None:
