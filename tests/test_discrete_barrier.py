@@ -7,13 +7,13 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from safe_marl.builders import make_env
-from safe_marl.components import dot
+from safe_marl.components import dot, norm
 from safe_marl.config import ShieldConfig
 from safe_marl.controllers import around_obstacles, go_to_target, make_go_to_target_policy
 from safe_marl.envs import PatrolConfig
 from safe_marl.experiments.stress import task_cost
 from safe_marl.safety import BarrierConfig
-from safe_marl.safety.barriers import braking_bound
+from safe_marl.safety.barriers import braking_bound, discrete_pair_barrier, separating_normal
 
 DT, BETA = 0.1, 0.5
 
@@ -48,6 +48,77 @@ def test_braking_bound_is_exact_and_keeps_the_invariant(gap, rate, extra, beta, 
     # and alpha* is the least such acceleration: just below it the invariant is lost
     g0, r0 = zoh(g, r, bound - 1e-6, dt)
     assert phi(g0, r0, beta, dt) < 1e-9
+
+
+def room(w, offset, velocity, beta):
+    """The braking invariant along ``w`` of a point at ``offset`` from a disc's centre."""
+    return dot(w, offset) - (-dot(w, velocity)).clamp_min(0) ** 2 / (2 * beta)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    offset=st.tuples(st.floats(-2.0, 2.0), st.floats(-2.0, 2.0)),
+    velocity=st.tuples(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0)),
+    beta=st.floats(0.05, 2.0),
+)
+def test_the_best_plane_leaves_the_most_braking_room(offset, velocity, beta):
+    """separating_normal maximises the braking invariant over every unit normal (against 7,201
+    angles), and is odd: the two sides of a pair get the same plane."""
+    q = torch.tensor(offset, dtype=torch.float64).view(2, 1)
+    v = torch.tensor(velocity, dtype=torch.float64).view(2, 1)
+    assume(float(norm(q)) > 1e-3)
+    w = separating_normal(q, v, beta)
+    angles = torch.linspace(-math.pi, math.pi, 7201, dtype=torch.float64)
+    grid = torch.stack([angles.cos(), angles.sin()])
+    assert abs(float(norm(w)) - 1) < 1e-9
+    assert float(room(w, q, v, beta)) >= float(room(grid, q, v, beta).max()) - 1e-5
+    assert torch.equal(separating_normal(-q, -v, beta), -w)
+
+
+def test_the_best_plane_does_not_slow_an_agent_passing_an_obstacle():
+    """An agent on a course 0.35 beside an obstacle's centre (D = 0.275) at speed 1: the row
+    behind the best plane lets it coast; the centre normal's row makes it brake."""
+    dp, dv = torch.tensor([[-1.0], [0.35]]), torch.tensor([[1.0], [0.0]])
+    for best_plane, coasts in ((True, True), (False, False)):
+        _, rhs, _, _ = discrete_pair_barrier(
+            dp, dv, torch.tensor(0.275), torch.tensor(BETA), DT, 0.3, 0.05, best_plane
+        )
+        assert bool(rhs[0] >= 0) == coasts  # row . 0 <= rhs: no acceleration needed
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.filter_too_much])
+@given(
+    x=st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4),
+    nominal=st.lists(st.floats(-3.0, 3.0), min_size=2, max_size=2),
+    decay=st.sampled_from([1.0, 0.3, 0.01]),
+)
+def test_an_agent_stays_behind_the_best_plane_from_any_invariant_state(x, nominal, decay):
+    """One agent anywhere in the best plane's invariant around an obstacle, any nominal action:
+    the shielded step is feasible, the agent stays outside the obstacle throughout the step, and
+    the next state is in the invariant again (each obstacle row stays feasible forever)."""
+    from safe_marl.safety import CBFSafetyFilter
+
+    r, d_s, radius, c = 0.05, 0.075, 0.15, BETA * DT**2 / 2
+    D = r + radius + d_s
+    p = torch.tensor(x[:2], dtype=torch.float64).view(1, 1, 2) * 1.5
+    v = torch.tensor(x[2:], dtype=torch.float64).view(1, 1, 2) * 1.5
+    centre, size = torch.zeros(1, 1, 2, dtype=torch.float64), torch.full((1, 1), radius)
+
+    def best_room(p, v):
+        q, u = p.view(2, 1), v.view(2, 1)
+        return float(room(separating_normal(q, u, BETA), q, u, BETA)) - D - c
+
+    assume(float(p.norm()) > D and best_room(p, v) >= 0)
+    shield = CBFSafetyFilter(
+        r, 1.0, BarrierConfig(gamma=decay, dt=DT, braking_fraction=BETA, wedge_rows=False)
+    )
+    safe, *diagnostics = shield(
+        torch.tensor(nominal, dtype=torch.float64).view(1, 1, 2), p, v, centre, size.double()
+    )
+    assert not diagnostics[2].any()  # infeasible
+    t = torch.linspace(0, DT, 51, dtype=torch.float64).view(-1, 1, 1)
+    assert (p + v * t + safe * t**2 / 2).norm(dim=-1).min() > D - 1e-9
+    assert best_room(p + v * DT + safe * DT**2 / 2, v + safe * DT) >= -1e-9
 
 
 def test_discrete_rows_hold_at_any_gain_where_the_inverse_barrier_overshoots():
@@ -161,7 +232,9 @@ def test_shielded_pair_stays_apart_from_any_invariant_state(x, nominal, decay):
     from safe_marl.safety.barriers import discrete_shared_barrier
 
     dt, r, d_s = 0.1, 0.05, 0.075
-    barrier = BarrierConfig(barrier="discrete", gamma=decay, margin=0.0, dt=dt)
+    barrier = BarrierConfig(
+        barrier="discrete", gamma=decay, margin=0.0, dt=dt, braking_fraction=BETA
+    )
     p = torch.tensor(x[:4], dtype=torch.float64).view(1, 2, 2)
     v = torch.tensor(x[4:], dtype=torch.float64).view(1, 2, 2)
     D = 2 * r + d_s

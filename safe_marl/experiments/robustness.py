@@ -26,10 +26,11 @@ from safe_marl.safety.constraints import sampled_data_margin
 #: open space: a wall 100 away from the 2 x 2 (3 x 3 for long delays) spawn area, no obstacles
 OPEN_SPACE = dict(n_obstacles=0, obstacle_positions=[], arena_half_size=100.0, spawn_half_size=1.5)
 #: the paper's inverse barrier, which these studies measure (the sensing-radius and delay
-#: bounds below are derived for it)
+#: bounds below are derived for it), with half the action bound counted on for braking
 PAPER = dict(
     barrier="inverse",
     gamma=1.0,
+    braking_fraction=0.5,
     margin=sampled_data_margin("inverse", PatrolConfig.a_max, PatrolConfig.dt),
 )
 COUNTS = (
@@ -70,7 +71,7 @@ def prediction_error(delay_steps: int, env: PatrolConfig) -> float:
 def adversary_rows(agent_steps: int, seed: int) -> list[dict]:
     """Two cooperative agents and one scripted pursuer (agent 2)."""
     rows = []
-    kappa_a_max = BarrierConfig.braking_fraction * PatrolConfig.a_max
+    kappa_a_max = PAPER["braking_fraction"] * PatrolConfig.a_max
     # (arena, pursuer bound, bound the barrier assumes)
     cases = [
         ("open", 0.25, 0.25),

@@ -310,7 +310,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--barrier", default=BarrierConfig.barrier)
     parser.add_argument("--braking-fraction", type=float, default=BarrierConfig.braking_fraction)
     parser.add_argument("--fallback-weight", type=float, default=BarrierConfig.fallback_weight)
-    parser.add_argument("--wedge-rows", action="store_true", help="BarrierConfig.wedge_rows")
+    parser.add_argument(
+        "--wedge-rows",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="BarrierConfig.wedge_rows (default: on for the discrete barrier)",
+    )
+    parser.add_argument(
+        "--obstacle-plane", default=BarrierConfig.obstacle_plane, help="best or centre"
+    )
     parser.add_argument("--k-nearest", type=int, default=None)
     parser.add_argument("--num-envs", type=int, default=512)
     parser.add_argument("--json", help="write the rows to this file")
@@ -334,6 +342,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             braking_fraction=args.braking_fraction,
             fallback_weight=args.fallback_weight,
             wedge_rows=args.wedge_rows,
+            obstacle_plane=args.obstacle_plane,
             k_nearest=args.k_nearest,
             dt=env.dt,
         )

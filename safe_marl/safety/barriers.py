@@ -83,6 +83,77 @@ def braking_bound(
     return torch.where(rest >= 0, -(y + rate) / dt, 2 * (c - gap - rate * dt) / dt**2)
 
 
+def _perpendicular(unit: Tensor) -> Tensor:
+    """A unit vector perpendicular to ``unit`` ``[d, ...]`` (d = 2 or 3), odd in ``unit`` (the
+    two agents of a pair, seeing ``-unit``, get opposite ones: the same plane)."""
+    if len(unit) == 2:
+        return torch.stack([-unit[1], unit[0]])
+    axis = torch.where(unit[2].abs() < 0.9, 2, 0)  # cross with z, or with x near the z axis
+    x, y, z = unit
+    zero = torch.zeros_like(x)
+    cross_z = torch.stack([y, -x, zero])
+    cross_x = torch.stack([zero, z, -y])
+    out = torch.where(axis == 2, cross_z, cross_x)
+    return out / norm(out).clamp_min(1e-12)
+
+
+def separating_normal(
+    offset: Tensor, velocity: Tensor, braking: Tensor | float, iterations: int = 16
+) -> Tensor:
+    """The unit normal ``w`` of the plane that leaves a moving point the most braking room (ours).
+
+    Any unit ``w`` gives a valid row against a disc of radius ``D`` around ``c``: the half-space
+    ``w . (x - c) >= D`` lies outside it, so :func:`braking_bound` along ``w`` keeps the point
+    out of the disc. The row asks least of a point at ``offset = x - c`` moving at ``v`` along the
+    ``w`` that maximises its braking invariant along ``w``,
+
+        f(w) = w . offset - max(0, -w . v)^2 / (2 beta),
+
+    concave on the ball ``||w|| <= 1``, so that the maximiser is its only point where
+    ``w ~ offset + (s / beta) v`` with ``s = max(0, -w . v)`` (KKT). Moving away from ``c``
+    (``offset . v >= 0``) it is the centre normal. Approaching, write ``w = cos(t) e + sin(t) l``
+    (``e`` the centre normal, ``l`` the unit normal to it on ``v``'s side, any side if ``v`` is
+    exactly head-on): ``offset + (s / beta) v`` turns monotonically from ``e`` toward ``v`` as
+    ``s`` grows, so the KKT point is the only sign change of ``df/dt`` (positive, then negative)
+    for ``t`` between 0 and the normal to ``v``. It is found by bisection on the angle:
+    ``iterations`` halvings of at most a right angle, each the bisector of two unit vectors (no
+    trigonometry). A point on a course that passes the disc gets a plane along its course and
+    is not slowed; one heading at it gets a tilted plane and swerves. Because the maximum at the
+    next state is at least the invariant along this step's plane, which the row keeps, each
+    such row stays feasible with braking ``beta`` from step to step. Computed without gradient:
+    the row's derivative holds ``w`` fixed, as the invariant's derivative at its maximum does.
+    """
+    with torch.no_grad():
+        q, v = offset.detach(), velocity.detach()
+        length = norm(q)
+        unit = q / length.clamp_min(1e-12)
+        along = dot(v, unit)
+        lateral = v - along * unit
+        lateral_speed = norm(lateral)
+        aside = lateral_speed > 1e-9 * norm(v)  # else exactly head-on: pick a side
+        side = torch.where(aside, lateral / lateral_speed.clamp_min(1e-30), _perpendicular(unit))
+        side = side - dot(side, unit) * unit  # a tiny lateral is mostly rounding: keep it normal
+        side = side / norm(side).clamp_min(1e-30)
+        lateral_speed, speed = dot(v, side), norm(v).clamp_min(1e-30)
+        # (cos, sin) of the angle from unit toward side; halved as the bisector of the two ends
+        lo_c, lo_s = torch.ones_like(along), torch.zeros_like(along)
+        hi_c, hi_s = lateral_speed / speed, -along / speed  # w normal to v
+        for _ in range(iterations):
+            c, s = lo_c + hi_c, lo_s + hi_s
+            r = (c**2 + s**2).sqrt()
+            c, s = c / r, s / r
+            rate = along * c + lateral_speed * s  # w . v, <= 0 up to hi
+            turn = lateral_speed * c - along * s  # d(w . v) / d angle
+            rising = -length * s - rate * turn / braking > 0
+            lo_c, lo_s = torch.where(rising, c, lo_c), torch.where(rising, s, lo_s)
+            hi_c, hi_s = torch.where(rising, hi_c, c), torch.where(rising, hi_s, s)
+        c, s = lo_c + hi_c, lo_s + hi_s
+        r = (c**2 + s**2).sqrt().clamp_min(1e-30)
+        approaching = along < 0
+        c, s = torch.where(approaching, c / r, 1.0), torch.where(approaching, s / r, 0.0)
+        return c * unit + s * side
+
+
 def discrete_pair_barrier(
     dp: Tensor,
     dv: Tensor,
@@ -91,19 +162,21 @@ def discrete_pair_barrier(
     dt: float,
     decay: float = 1.0,
     decay_distance: float = math.inf,
+    best_plane: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """The exact discrete-time row of a pair (ours): :func:`braking_bound` along ``w = dp / n``.
+    """The exact discrete-time row of a pair (ours): :func:`braking_bound` along a unit ``w``,
+    the centre normal ``dp / n`` or, with ``best_plane``, :func:`separating_normal`.
 
     ``w.dp - D`` lower-bounds ``n - D`` at every later time, so keeping the 1-D invariant along
     ``w`` over the step keeps the pair apart. Returns ``(row, rhs, gap, in_domain)`` like
-    :func:`pair_barrier`: ``row = -w``, ``rhs = -alpha*`` on the relative acceleration, and
-    whether ``n - D > DOMAIN_EPS``.
+    :func:`pair_barrier`: ``row = -w``, ``rhs = -alpha*`` on the relative acceleration, the gap
+    along ``w`` and whether ``n - D > DOMAIN_EPS``.
     """
     n = norm(dp)
-    gap = n - distance
-    w = dp / n.clamp_min(1e-12)
+    w = separating_normal(dp, dv, braking) if best_plane else dp / n.clamp_min(1e-12)
+    gap = dot(w, dp) - distance
     bound = braking_bound(gap, dot(w, dv), braking, dt, decay, decay_distance)
-    return -w, -bound, gap, gap > DOMAIN_EPS
+    return -w, -bound, gap, n - distance > DOMAIN_EPS
 
 
 def discrete_shared_barrier(
@@ -214,11 +287,12 @@ def pair_barrier(
     barrier: str,
     dt: float | None = None,
     decay_distance: float = math.inf,
+    best_plane: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Pairwise barrier (eqs. 15-21) for relative state ``dp, dv`` ``[d, ...]``.
 
     ``barrier="discrete"`` gives :func:`discrete_pair_barrier` instead (step ``dt``, decay
-    ``gamma`` within ``decay_distance``).
+    ``gamma`` within ``decay_distance``, ``best_plane``).
 
     Args:
         distance: ``D`` ``[...]``, required centre distance (radii + ``d_s`` + margin).
@@ -231,7 +305,9 @@ def pair_barrier(
         domain the square root is undefined; ``rhs`` and ``h`` are then finite placeholders).
     """
     if barrier == "discrete":
-        return discrete_pair_barrier(dp, dv, distance, braking, _step(dt), gamma, decay_distance)
+        return discrete_pair_barrier(
+            dp, dv, distance, braking, _step(dt), gamma, decay_distance, best_plane
+        )
     n = norm(dp)
     slack = n - distance
     in_domain = slack > DOMAIN_EPS

@@ -42,6 +42,13 @@ class Barrier(StrEnum):
     linear = "linear"
 
 
+class ObstaclePlane(StrEnum):
+    """Which plane a ``"discrete"`` obstacle row keeps the agent behind (:class:`BarrierConfig`)."""
+
+    best = "best"
+    centre = "centre"
+
+
 class Cooperation(StrEnum):
     """How a cooperative pair shares its row (:class:`BarrierConfig`)."""
 
@@ -73,6 +80,12 @@ class BarrierConfig:
             for braking (``A_br = kappa a_max``). With ``kappa < 1`` an agent keeps authority to
             satisfy several barriers that become critical together (an obstacle and a
             neighbour, a corner), which is what makes the composed QP infeasible otherwise.
+        obstacle_plane: ``"discrete"`` obstacle rows keep the agent behind the plane that
+            leaves it the most braking room (``"best"``,
+            :func:`~safe_marl.safety.barriers.separating_normal`: an agent passing an obstacle
+            is not slowed, one heading at it swerves), or behind the plane normal to the
+            centre line (``"centre"``). Any such plane excludes the disc; ``"best"`` keeps each
+            row feasible from step to step (``docs/safety.md``).
         cooperation: ``"split"``, each agent takes its share ``a_max,a / (a_max,a + a_max,b)``
             of the pair constraint (Wang, Ames, Egerstedt 2017), or ``"observed"``, the paper's
             alternative that moves the neighbour's observed acceleration to the right side.
@@ -89,7 +102,8 @@ class BarrierConfig:
         wedge_rows: ``"discrete"`` adds to every agent's rows the wedge row of
             :func:`~safe_marl.safety.barriers.discrete_wedge_barrier`: braking before the apex
             of any two rows more than 90 degrees apart, where the two could not both get their
-            braking (squeezes); the fallback relaxes it as much as a neighbour's row.
+            braking (squeezes); the fallback relaxes it as much as a neighbour's row. ``None``:
+            on for ``"discrete"`` (the other barriers have none).
         fallback_weight: when an agent's rows are infeasible, the least-violation fallback
             relaxes the rows against obstacles, walls and non-cooperative agents by this
             fraction of the slack it gives the cooperative neighbours' rows (whose other half
@@ -102,7 +116,8 @@ class BarrierConfig:
     dt: float = 0.1
     decay_distance: float = 0.05
     margin: float = 0.0
-    braking_fraction: float = 0.5
+    braking_fraction: float = 0.6
+    obstacle_plane: ObstaclePlane = ObstaclePlane.best
     cooperation: Cooperation = Cooperation.split
     sensing_radius: float = float("inf")
     k_nearest: int | None = None
@@ -110,7 +125,12 @@ class BarrierConfig:
     neighbour_lag: float = 0.0
     neighbour_margin: float = 0.0
     fallback_weight: float = 0.1
-    wedge_rows: bool = False
+    wedge_rows: bool | None = None
+
+    @property
+    def with_wedge_rows(self) -> bool:
+        """``wedge_rows``, with ``None`` resolved: on for ``"discrete"``."""
+        return self.barrier == "discrete" if self.wedge_rows is None else self.wedge_rows
 
     def __post_init__(self) -> None:
         require_finite(self, allow_inf=("sensing_radius", "decay_distance"))
@@ -122,6 +142,7 @@ class BarrierConfig:
             raise ValueError(f"gamma must be finite and > 0, got {self.gamma}")
         self.barrier = choice(Barrier, self.barrier, "barrier")
         self.cooperation = choice(Cooperation, self.cooperation, "cooperation")
+        self.obstacle_plane = choice(ObstaclePlane, self.obstacle_plane, "obstacle_plane")
         if self.barrier == "discrete" and self.gamma > 1:
             raise ValueError(
                 f"gamma is the decay in (0, 1] for barrier='discrete', got {self.gamma}"
@@ -318,7 +339,7 @@ def component_rows(
     planes = []  # how far along each row the agent may go (inf: not seen), for wedge_rows
 
     def keep_plane(value: Tensor, visible: Tensor | None) -> None:
-        if cfg.wedge_rows:
+        if cfg.with_wedge_rows:
             planes.append(value if visible is None else torch.where(visible, value, math.inf))
 
     if n > 1:
@@ -386,6 +407,7 @@ def component_rows(
             cfg.barrier,
             cfg.dt,
             cfg.decay_distance,
+            cfg.obstacle_plane == "best",
         )
         gap = norm(dp) - agent_radius - radius
         visible = seen(gap)
@@ -429,7 +451,7 @@ def component_rows(
         rows.append(row), rhs.append(b), weights.append(torch.full_like(b, cfg.fallback_weight))
         out = torch.maximum(out, group_out)
 
-    if cfg.wedge_rows and rows:
+    if cfg.with_wedge_rows and rows:
         row, b = discrete_wedge_barrier(
             torch.cat(rows, 1),
             torch.cat(planes),
