@@ -34,6 +34,23 @@ def test_every_experiment_composes_and_builds(experiment):
     assert env.step(td)["next", "agents", "reward"].shape == (2, cfg.env.n_agents, 1)
 
 
+def test_the_centre_plane_shield_is_the_comparison_it_names():
+    default, centre = (
+        composed("+experiment=patrol_cbf", f"shield={s}") for s in ("cbf", "cbf_centre")
+    )
+    assert (default.shield.barrier.obstacle_plane, default.shield.barrier.with_wedge_rows) == (
+        "best",
+        True,
+    )
+    barrier = centre.shield.barrier
+    assert (barrier.obstacle_plane, barrier.wedge_rows, barrier.braking_fraction) == (
+        "centre",
+        False,
+        0.5,
+    )
+    assert dataclasses.replace(centre, shield=default.shield) == default
+
+
 def test_the_yaml_groups_hold_no_second_copy_of_the_defaults():
     """The dataclasses are the one source of every default; the shield's links to the env's
     settings and training's compile switches are the only values the YAML sets."""

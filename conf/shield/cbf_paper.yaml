@@ -6,3 +6,4 @@ defaults:
 barrier:
   barrier: inverse
   gamma: 1.0
+  braking_fraction: 0.5

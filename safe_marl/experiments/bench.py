@@ -590,15 +590,20 @@ def bench_update(calls: int) -> list[dict]:
 
 def bench_collection(sizes: list[int], batches: int) -> list[dict]:
     """Training frames per second of TorchRL's ``Collector`` with the exploring MADDPG policy,
-    ``+experiment=patrol_cbf``'s shield (compiled, as training runs it, and eager) against none,
-    collected in turn; ``sizes`` are env counts (50: the training batch), each batch one
-    episode of every env."""
+    ``+experiment=patrol_cbf``'s shield (compiled, as training runs it, and eager) and the
+    centre-plane shield ``shield=cbf_centre`` (compiled) against none, collected in turn;
+    ``sizes`` are env counts (50: the training batch), each batch one episode of every env."""
     from torchrl.collectors import Collector
 
     rows = []
     for num_envs in sizes:
         collectors = {}
-        for experiment in ("patrol_maddpg", "patrol_cbf", "patrol_cbf shield.compile=false"):
+        for experiment in (
+            "patrol_maddpg",
+            "patrol_cbf",
+            "patrol_cbf shield.compile=false",
+            "patrol_cbf shield=cbf_centre",
+        ):
             cfg = _config([f"+experiment={experiment.split()[0]}", *experiment.split()[1:]])
             env = make_env(cfg.env, cfg.shield, num_envs, 0)
             frames = num_envs * cfg.env.max_steps
@@ -624,6 +629,8 @@ def bench_collection(sizes: list[int], batches: int) -> list[dict]:
                 shielded_vs_unshielded=medians["patrol_maddpg"] / medians["patrol_cbf"],
                 eager_shield_vs_unshielded=medians["patrol_maddpg"]
                 / medians["patrol_cbf shield.compile=false"],
+                centre_shield_vs_unshielded=medians["patrol_maddpg"]
+                / medians["patrol_cbf shield=cbf_centre"],
             )
         )
     return rows

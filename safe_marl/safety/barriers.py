@@ -173,8 +173,11 @@ def discrete_pair_barrier(
     along ``w`` and whether ``n - D > DOMAIN_EPS``.
     """
     n = norm(dp)
-    w = separating_normal(dp, dv, braking) if best_plane else dp / n.clamp_min(1e-12)
-    gap = dot(w, dp) - distance
+    if best_plane:
+        w = separating_normal(dp, dv, braking)
+        gap = dot(w, dp) - distance
+    else:
+        w, gap = dp / n.clamp_min(1e-12), n - distance
     bound = braking_bound(gap, dot(w, dv), braking, dt, decay, decay_distance)
     return -w, -bound, gap, n - distance > DOMAIN_EPS
 
