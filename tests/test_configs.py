@@ -48,17 +48,20 @@ def test_the_centre_plane_shield_is_the_comparison_it_names():
         False,
         0.5,
     )
+    # the studies measured with it trained without the projection loss
+    assert (default.shield.projection_loss, centre.shield.projection_loss) == (10, 0)
     assert dataclasses.replace(centre, shield=default.shield) == default
 
 
 def test_the_yaml_groups_hold_no_second_copy_of_the_defaults():
     """The dataclasses are the one source of every default; the shield's links to the env's
-    settings and training's compile switches are the only values the YAML sets."""
+    settings and training's switches (compile, the projection loss) are the only values the
+    YAML sets."""
     cfg, default = composed(), Config()
     linked = {"sensing_radius": cfg.env.sensing_radius}
     assert cfg.shield.barrier == dataclasses.replace(default.shield.barrier, **linked)
     assert cfg.shield == dataclasses.replace(
-        default.shield, barrier=cfg.shield.barrier, compile=True
+        default.shield, barrier=cfg.shield.barrier, compile=True, projection_loss=10.0
     )
     assert cfg.algorithm == dataclasses.replace(default.algorithm, compile=True)
     assert dataclasses.replace(cfg, shield=default.shield, algorithm=default.algorithm) == default

@@ -10,3 +10,6 @@ barrier:
 # Training compiles the shield (the library's default is eager): repaid within a default run
 # (docs/performance.md).
 compile: true
+# Training pulls the actor toward the shield's safe set (the projection loss, docs/learning.md):
+# Patrolman II learns to check in where the default learner pushes into walls and stalls.
+projection_loss: 10

@@ -8,3 +8,4 @@ barrier:
   braking_fraction: 0.5
   obstacle_plane: centre
   wedge_rows: false
+projection_loss: 0  # the studies measured with it had no projection loss

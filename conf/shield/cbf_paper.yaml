@@ -7,3 +7,4 @@ barrier:
   barrier: inverse
   gamma: 1.0
   braking_fraction: 0.5
+projection_loss: 0  # its committed reports were trained without the projection loss
