@@ -195,6 +195,8 @@ def test_fig5_is_the_saved_late_episode_and_the_report_counts_all_five_check_ins
     assert saved["episode"] == 48 and saved["position"].shape == (11, 2, 2)
     text = write_report(tmp_path, window=2).read_text()
     assert "checked in at all five points: MADDPG-CBF: 3 of 8." in text
+    # last 10% of 4 episodes: the last one of each seed
+    assert "last 10%, per seed: MADDPG-CBF: 4.00 (seed 0), 1.00 (seed 1)." in text
     assert "Fig. 5: MADDPG-CBF, seed 0: training episode 48, 3 check-ins" in text
 
 

@@ -99,7 +99,7 @@ def test_the_projection_loss_is_part_of_the_update(tmp_path):
 
 @pytest.mark.slow
 def test_a_short_training_run_learns_to_check_in(tmp_path):
-    # 400 episodes with the projection loss (the fastest learner, README): Patrolman II's
+    # 400 episodes of the default learner (with the projection loss): Patrolman II's
     # deterministic check-ins per evaluation episode against a random policy's on the same task
     from safe_marl.envs import PatrolEnv
     from safe_marl.metrics import episode_stats
@@ -107,7 +107,6 @@ def test_a_short_training_run_learns_to_check_in(tmp_path):
     out = run(
         tmp_path,
         "+experiment=patrol_cbf",
-        "shield.projection_loss=10",
         "train.episodes=400",
         "train.eval_every=0",
         *EAGER,

@@ -314,6 +314,18 @@ def all_five_late(runs: list[Run], labels: Iterable[str], last: int = 500) -> st
     return "; ".join(parts)
 
 
+def per_seed_late(runs: list[Run], labels: Iterable[str]) -> str:
+    """Per label: each seed's Patrolman II check-ins per episode over its last 10% of training,
+    e.g. ``MADDPG-CBF: 3.01 (seed 0), 2.92 (seed 1)``: a mean over seeds hides a failed seed."""
+    parts = []
+    for label in labels:
+        own = [r for r in runs if r.label == label]
+        late = [r.columns["checkins"][-max(1, len(r.columns["checkins"]) // 10) :] for r in own]
+        seeds = ", ".join(f"{x.mean():.2f} (seed {r.seed})" for r, x in zip(own, late, strict=True))
+        parts.append(f"{label}: {seeds}")
+    return "; ".join(parts)
+
+
 def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Path:
     """Table I, Figs. 4-7 and the summary of the runs below ``folder`` into ``out`` (default:
     ``folder``); returns the Markdown path."""
@@ -411,6 +423,10 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
             f"({np.concatenate(checkins).mean():.3f}) | {waypoints} | "
             f"{stabilisation_episode(c['smooth'])} | {level:,.0f} |"
         )
+    lines += [
+        "",
+        f"Patrolman II check-ins per episode, last 10%, per seed: {per_seed_late(runs, curves)}.",
+    ]
     lines += shield_off_table(runs)
     if shield_use_figure(runs, window, out / "fig8_shield_use.png"):
         lines += ["", "![Shield use over training](fig8_shield_use.png)"]
