@@ -49,6 +49,11 @@ class Run:
     columns: dict[str, np.ndarray]  # one value per training episode
 
 
+def last_tenth(x: np.ndarray) -> np.ndarray:
+    """The last 10% of a per-episode series (at least one episode): "late in training"."""
+    return x[-max(1, len(x) // 10) :]
+
+
 def algorithm_label(config: dict) -> str:
     """``MADDPG``, ``MADDPG-CBF`` or ``MADDPG-CBF (differentiable)`` from a run's config."""
     shield = config["shield"]
@@ -151,7 +156,7 @@ def reward_curves(runs: list[Run], window: int) -> dict[str, dict[str, np.ndarra
 def stabilisation_episode(curve: np.ndarray, tolerance: float = 0.01) -> int:
     """First episode from which the curve stays within ``tolerance`` (relative) of its final
     level, the mean of its last 10%."""
-    final = curve[-max(1, len(curve) // 10) :].mean()
+    final = last_tenth(curve).mean()
     outside = np.abs(curve - final) > tolerance * abs(final)
     return int(np.nonzero(outside)[0][-1] + 1) if outside.any() else 0
 
@@ -320,7 +325,7 @@ def per_seed_late(runs: list[Run], labels: Iterable[str]) -> str:
     parts = []
     for label in labels:
         own = [r for r in runs if r.label == label]
-        late = [r.columns["checkins"][-max(1, len(r.columns["checkins"]) // 10) :] for r in own]
+        late = [last_tenth(r.columns["checkins"]) for r in own]
         seeds = ", ".join(f"{x.mean():.2f} (seed {r.seed})" for r, x in zip(own, late, strict=True))
         parts.append(f"{label}: {seeds}")
     return "; ".join(parts)
@@ -417,7 +422,7 @@ def write_report(folder: Path, window: int = 100, out: Path | None = None) -> Pa
         if all("waypoints" in r.columns for r in own):
             late = [r.columns["waypoints"][-t:] for r, t in zip(own, tenth, strict=True)]
             waypoints = f"{np.concatenate(late).mean():.3f}"
-        level = c["smooth"][-max(1, len(c["smooth"]) // 10) :].mean()
+        level = last_tenth(c["smooth"]).mean()
         lines.append(
             f"| {label} | {first.mean():.3f} → {last.mean():.3f} "
             f"({np.concatenate(checkins).mean():.3f}) | {waypoints} | "
