@@ -79,6 +79,9 @@ class ShieldConfig:
     #: barrier's ``margin``): the actor learns to keep this much further from every entity than
     #: the shield requires, so that small errors of its action leave the shield nothing to do
     projection_margin: float = 0.0
+    #: the projection loss on this many samples of each minibatch (its first, so uniform draws
+    #: too), the QP's cost growing with them; ``None``: all ``algorithm.batch_size``
+    projection_samples: int | None = None
 
     def __post_init__(self) -> None:
         self.learn_from = choice(LearnFrom, self.learn_from, "shield.learn_from")
@@ -94,6 +97,16 @@ class ShieldConfig:
         if not 0 <= self.projection_loss < float("inf"):
             raise ValueError(
                 f"shield.projection_loss must be finite and >= 0, got {self.projection_loss}"
+            )
+        if self.projection_samples is not None and self.projection_samples < 1:
+            raise ValueError(
+                f"shield.projection_samples must be >= 1 (or null: all), got "
+                f"{self.projection_samples}"
+            )
+        if self.projection_samples is not None and not self.projection_loss:
+            raise ValueError(
+                "shield.projection_samples sets the projection loss's samples, but "
+                "shield.projection_loss=0"
             )
         if not 0 <= self.projection_margin < float("inf"):
             raise ValueError(
@@ -189,6 +202,12 @@ class Config:
         self.task = choice(Task, self.task, "task")
         if self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
+        samples = self.shield.projection_samples
+        if samples is not None and samples > self.algorithm.batch_size:
+            raise ValueError(
+                f"shield.projection_samples={samples} exceeds the minibatch, "
+                f"algorithm.batch_size={self.algorithm.batch_size}"
+            )
         if self.task == Task.evaluate and not self.resume:
             raise ValueError("task=evaluate needs resume=<run folder> (the run to evaluate)")
 

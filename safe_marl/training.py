@@ -207,7 +207,11 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     if cfg.shield.enabled and cfg.shield.differentiable:
         safety = make_shield_module(cfg.env, cfg.shield)
     if cfg.shield.enabled and cfg.shield.projection_loss:
-        projection = (make_projection_target(cfg.env, cfg.shield), cfg.shield.projection_loss)
+        projection = (
+            make_projection_target(cfg.env, cfg.shield),
+            cfg.shield.projection_loss,
+            cfg.shield.projection_samples,
+        )
     algo = make_maddpg(env, cfg.algorithm, safety, projection)
 
     start_episode, collisions = 0, 0

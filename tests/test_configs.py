@@ -77,6 +77,8 @@ def test_the_yaml_groups_hold_no_second_copy_of_the_defaults():
         ("shield.barrier.gamma=inf", "gamma"),
         ("shield.projection_loss=-1", "projection_loss"),
         ("shield.projection_margin=nan", "projection_margin"),
+        ("shield.projection_samples=0", "projection_samples"),
+        ("shield.projection_samples=2048", "projection_samples=2048 exceeds"),
         ("shield.correction_penalty_power=0", "correction_penalty_power"),
         ("threads=0", "threads"),
     ],
@@ -84,6 +86,11 @@ def test_the_yaml_groups_hold_no_second_copy_of_the_defaults():
 def test_invalid_config_fails_fast(override, message):
     with pytest.raises(Exception, match=message):
         composed("+experiment=patrol_cbf", override)
+
+
+def test_projection_samples_without_the_projection_loss_is_refused():
+    with pytest.raises(ValueError, match="projection_samples.*projection_loss=0"):
+        composed("+experiment=patrol_cbf", "shield=cbf_centre", "shield.projection_samples=256")
 
 
 @pytest.mark.parametrize("option", ["shield.projection_loss=10", "shield.correction_penalty=10"])

@@ -73,6 +73,29 @@ def test_the_projection_loss_teaches_the_actor_what_the_shield_lets_through():
     assert before > 0.5 and float(distance()) < 0.05 * before
 
 
+def test_the_projection_loss_on_a_minibatchs_first_samples():
+    # shield.projection_samples: the QP runs on the first samples only; their safe actions are
+    # those the whole minibatch's projection gives them, and the update takes them as its target
+    torch.manual_seed(0)
+    cfg = composed("+experiment=patrol_cbf", "shield.compile=false", "algorithm.compile=false")
+    env = make_env(cfg.env, cfg.shield, 16, 0)
+    with torch.no_grad():
+        batch = env.rollout(5, break_when_any_done=False).reshape(-1)
+    shield = make_shield_module(cfg.env, cfg.shield)
+    algo = make_maddpg(env, cfg.algorithm, projection=(shield, 10.0, 8))
+    whole = make_projection(algo.policy, shield)(batch)
+    first = algo.projection(batch)
+    assert first.shape == (8, *whole.shape[1:])
+    torch.testing.assert_close(first, whole[:8])
+    # the update's projection term is the distance of the first 8 actions to the given targets
+    target = first + 0.5
+    with torch.no_grad():
+        action = algo.policy(batch[:8].select(("agents", "observation")))["agents", "action"]
+        expected = projection_distance(action, target)
+    losses = algo.update(batch.clone(), target)
+    torch.testing.assert_close(losses["loss_projection"], expected)
+
+
 def test_the_projection_margin_aims_inside_the_shields_safe_set():
     # agents moving toward the +x wall at full thrust: the shield brakes them; the projection
     # loss's target with a margin brakes harder, and the shield lets that target through as is

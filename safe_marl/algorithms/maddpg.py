@@ -34,8 +34,6 @@ from safe_marl.algorithms.networks import BatchedMLP
 from safe_marl.checks import choice, require_finite
 
 GROUP = "agents"
-#: where :meth:`MADDPG.learn` puts the shield's answer to the current actor's action
-PROJECTED_ACTION = (GROUP, "projected_action")
 
 
 class Activation(StrEnum):
@@ -130,10 +128,11 @@ class MADDPG:
     target_updater: SoftUpdate
     optimiser: torch.optim.Optimizer
 
-    #: one gradient step on a sampled batch, returning the losses (:func:`make_update`)
-    update: Callable[[TensorDictBase], TensorDictBase]
-    #: the safe action of the current actor on a batch (:func:`make_projection`), for the
-    #: projection loss; ``None``: no projection loss
+    #: one gradient step on a sampled batch and, with the projection loss, the safe actions of
+    #: its first samples; returns the losses (:func:`make_update`)
+    update: Callable[[TensorDictBase, torch.Tensor | None], TensorDictBase]
+    #: the safe action of the current actor on a batch's first samples (:func:`make_projection`),
+    #: for the projection loss; ``None``: no projection loss
     projection: Callable[[TensorDictBase], torch.Tensor] | None = None
 
     def learn(self, replay: ReplayBuffer, updates: int, batch_size: int) -> TensorDictBase:
@@ -143,9 +142,8 @@ class MADDPG:
         so this is the same distribution as one draw per step, with one call's overhead."""
         batches = replay.sample(updates * batch_size).reshape(updates, batch_size)
         for batch in batches.unbind(0):
-            if self.projection is not None:
-                batch.set(PROJECTED_ACTION, self.projection(batch))
-            losses = self.update(batch)
+            projected = None if self.projection is None else self.projection(batch)
+            losses = self.update(batch, projected)
         return losses
 
 
@@ -159,16 +157,19 @@ def projection_distance(action: torch.Tensor, projected: torch.Tensor) -> torch.
 
 
 def make_projection(
-    policy: TensorDictModuleBase, safety_module: TensorDictModule
+    policy: TensorDictModuleBase, safety_module: TensorDictModule, samples: int | None = None
 ) -> Callable[[TensorDictBase], torch.Tensor]:
-    """``batch -> P(policy(batch))``: the safety layer's action for the current deterministic
-    actor on replayed states (``safety_module`` reads the safety state the batch carries)."""
+    """``batch -> P(policy(batch[:samples]))``: the safety layer's action for the current
+    deterministic actor on the first ``samples`` replayed states (``None``: all of them;
+    ``safety_module`` reads the safety state the batch carries). Minibatches are uniform draws,
+    so their first samples are too; the QP's cost grows with the samples, the actor's loss
+    needs only an unbiased estimate of its distance to the safe set."""
     action_key = policy.out_keys[-1]
     keys = [k for k in dict.fromkeys([*policy.in_keys, *safety_module.in_keys]) if k != action_key]
 
     def projected(batch: TensorDictBase) -> torch.Tensor:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            return safety_module(policy(batch.select(*keys))).get(action_key)
+            return safety_module(policy(batch[:samples].select(*keys))).get(action_key)
 
     return projected
 
@@ -225,23 +226,27 @@ def make_update(
     policy: TensorDictModuleBase | None = None,
     projection_weight: float = 0.0,
     compile_options: dict | None = None,
-) -> Callable[[TensorDictBase], TensorDictBase]:
+) -> Callable[[TensorDictBase, torch.Tensor | None], TensorDictBase]:
     """One gradient step of actor and critic (one backward through both losses, clipped
     jointly), the optimiser step and the soft target update. With ``projection_weight``, the
-    actor's loss adds that times :func:`projection_distance` of ``policy``'s action to the
-    batch's ``PROJECTED_ACTION``. With ``compile_options``, the losses and the step are each
-    one ``torch.compile`` call, and the backward runs between them; from the third call with a
-    batch size, dynamo's guards are skipped."""
+    actor's loss adds that times :func:`projection_distance` of ``policy``'s action on the
+    batch's first samples to ``projected``, their safe actions (:func:`make_projection`).
+    With ``compile_options``, the losses and the step are each one ``torch.compile`` call, and
+    the backward runs between them; from the third call with a batch size, dynamo's guards are
+    skipped."""
     parameters = list(loss.parameters())
     kept = ["loss_actor", "loss_value"] + (["loss_projection"] if projection_weight else [])
 
-    def objective(batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
+    def objective(
+        batch: TensorDictBase, projected: torch.Tensor | None
+    ) -> tuple[torch.Tensor, TensorDictBase]:
         losses = loss(batch)
         total = losses["loss_actor"] + losses["loss_value"]
         if projection_weight:
             # the actor's forward once more: DDPGLoss does not return the action it evaluated
-            action = policy(batch.select(*policy.in_keys)).get(policy.out_keys[-1])
-            distance = projection_distance(action, batch.get(PROJECTED_ACTION))
+            sub = batch[: len(projected)].select(*policy.in_keys)
+            action = policy(sub).get(policy.out_keys[-1])
+            distance = projection_distance(action, projected)
             losses.set("loss_projection", distance)
             total = total + projection_weight * distance
         return total, losses.select(*kept)
@@ -264,8 +269,8 @@ def make_update(
         objective = torch.compile(objective, options=compile_options)
         step = torch.compile(step, options=compile_options)
 
-    def update(batch: TensorDictBase) -> TensorDictBase:
-        total, losses = objective(batch)
+    def update(batch: TensorDictBase, projected: torch.Tensor | None = None) -> TensorDictBase:
+        total, losses = objective(batch, projected)
         total.backward()
         step()
         return losses.detach()
@@ -274,14 +279,20 @@ def make_update(
         return update
     calls: Counter[tuple] = Counter()
 
-    def compiled_update(batch: TensorDictBase) -> TensorDictBase:
+    def compiled_update(
+        batch: TensorDictBase, projected: torch.Tensor | None = None
+    ) -> TensorDictBase:
         # two calls compile every graph of a batch size and grad mode; from then on nothing the
         # guards check changes (the update's tensors are its own, its batches one layout), so
         # they are skipped (4-5% of an update); a graph that is still missing raises
-        signature = (batch.batch_size, torch.is_grad_enabled())
+        signature = (
+            batch.batch_size,
+            None if projected is None else projected.shape,
+            torch.is_grad_enabled(),
+        )
         warm = calls[signature] >= 2
         with torch.compiler.set_stance(skip_guard_eval_unsafe=True) if warm else nullcontext():
-            losses = update(batch)
+            losses = update(batch, projected)
         calls[signature] += 1
         return losses
 
@@ -326,7 +337,7 @@ def make_maddpg(
     env: EnvBase,
     cfg: MADDPGConfig,
     safety_module: nn.Module | None = None,
-    projection: tuple[TensorDictModule, float] | None = None,
+    projection: tuple[TensorDictModule, float] | tuple[TensorDictModule, float, int] | None = None,
 ) -> MADDPG:
     """Assemble MADDPG for ``env`` (its ``"agents"`` group, README "Data contract").
 
@@ -334,9 +345,10 @@ def make_maddpg(
         safety_module: if given (a :func:`~safe_marl.safety.make_safety_module`), the *loss*
             differentiates through it: the critic sees, and the actor's gradient flows through,
             the safe action ``safety(policy(obs))``.
-        projection: ``(safety module, weight)``: the actor's loss adds ``weight`` times its
-            :func:`projection_distance` to the safe set of that safety module (which must not
-            be differentiated: it is called without gradients).
+        projection: ``(safety module, weight[, samples])``: the actor's loss adds ``weight``
+            times its :func:`projection_distance` to the safe set of that safety module (which
+            must not be differentiated: it is called without gradients), on the first
+            ``samples`` of each minibatch (default: all of it).
     """
     action_spec = env.full_action_spec_unbatched[GROUP, "action"]
     n_agents, act_dim = action_spec.shape
@@ -416,5 +428,8 @@ def make_maddpg(
         weight,
         options if cfg.compile else None,
     )
-    projected = None if projection is None else make_projection(policy, projection[0])
+    projected = None
+    if projection is not None:
+        target, _, *samples = projection
+        projected = make_projection(policy, target, *samples)
     return MADDPG(policy, explore, loss, target_updater, optimiser, update, projected)

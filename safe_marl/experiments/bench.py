@@ -42,13 +42,14 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
 from safe_marl.algorithms.maddpg import MADDPGConfig, Networks, make_maddpg
-from safe_marl.builders import make_env
+from safe_marl.builders import make_env, make_projection_target
 from safe_marl.config import Config, ShieldConfig, register_configs, to_config
 from safe_marl.envs import PatrolConfig
 from safe_marl.safety import CBFSafetyFilter
 from safe_marl.safety.constraints import BarrierConfig
 from safe_marl.safety.qp import solve_safety_qp
 from safe_marl.safety.reference import solve_reference
+from safe_marl.training import train
 
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
@@ -429,8 +430,6 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
     """Frames and gradient updates per second of short runs, and a cProfile of where the wall
     time goes; with ``full_run`` the wall time and peak resident memory of whole default runs
     (and of the swarm's)."""
-    from safe_marl.training import train
-
     out = []
     for experiment in experiments:
         cfg = _config(
@@ -580,6 +579,22 @@ def bench_update(calls: int) -> list[dict]:
         algo = make_maddpg(env, dataclasses.replace(cfg, **variant))
         name = ", ".join(f"{k}={getattr(v, 'value', v)}" for k, v in variant.items())
         fns[f"project, {name}"] = functools.partial(algo.learn, replay, updates, cfg.batch_size)
+    # training's default update: compiled, with the projection loss's shield call (patrol_cbf's
+    # shield on the first `samples` of each minibatch; None: all of them, the default)
+    train_cfg = _config(["+experiment=patrol_cbf"])
+    target = make_projection_target(train_cfg.env, train_cfg.shield)
+    replay_safety = TensorDictReplayBuffer(storage=LazyTensorStorage(len(batch)))
+    replay_safety.extend(batch.select(*keys, *target.in_keys))
+    for samples in (None, 256):
+        algo = make_maddpg(
+            env,
+            dataclasses.replace(cfg, compile=True),
+            projection=(target, train_cfg.shield.projection_loss, samples),
+        )
+        name = f"compile=True, projection loss on {samples or cfg.batch_size} samples"
+        fns[f"project, {name}"] = functools.partial(
+            algo.learn, replay_safety, updates, cfg.batch_size
+        )
     medians = {k: s / updates for k, s in alternating_medians(fns, calls).items()}
     plain_s = medians["plain PyTorch"]
     return [
