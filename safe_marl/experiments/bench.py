@@ -527,9 +527,11 @@ def alternating_medians(fns: dict[str, Callable[[], object]], calls: int) -> dic
     return {name: statistics.median(t) for name, t in times.items()}
 
 
-def _transitions(num_envs: int) -> tuple[EnvBase, TensorDictBase]:
-    """One collected batch of the unshielded patrol task (the training batch, random actor)."""
-    cfg = _config(["+experiment=patrol_maddpg"])
+def _transitions(
+    num_envs: int, experiment: str = "patrol_maddpg"
+) -> tuple[EnvBase, TensorDictBase]:
+    """One collected batch of ``experiment``'s env (the training batch, an untrained actor)."""
+    cfg = _config([f"+experiment={experiment}"])
     env = make_env(cfg.env, cfg.shield, num_envs, 0)
     algo = make_maddpg(env, cfg.algorithm)
     with torch.no_grad():
@@ -580,11 +582,14 @@ def bench_update(calls: int) -> list[dict]:
         name = ", ".join(f"{k}={getattr(v, 'value', v)}" for k, v in variant.items())
         fns[f"project, {name}"] = functools.partial(algo.learn, replay, updates, cfg.batch_size)
     # training's default update: compiled, with the projection loss's shield call (patrol_cbf's
-    # shield on the first `samples` of each minibatch; None: all of them, the default)
+    # shield on the first `samples` of each minibatch; None: all of them, the default), on
+    # shielded transitions as training replays them (unshielded ones start inside obstacles,
+    # where the QP takes its slow repair path)
     train_cfg = _config(["+experiment=patrol_cbf"])
     target = make_projection_target(train_cfg.env, train_cfg.shield)
-    replay_safety = TensorDictReplayBuffer(storage=LazyTensorStorage(len(batch)))
-    replay_safety.extend(batch.select(*keys, *target.in_keys))
+    shielded = _transitions(50, "patrol_cbf")[1]
+    replay_safety = TensorDictReplayBuffer(storage=LazyTensorStorage(len(shielded)))
+    replay_safety.extend(shielded.select(*keys, *target.in_keys))
     for samples in (None, 256):
         algo = make_maddpg(
             env,
