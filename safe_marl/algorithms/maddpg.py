@@ -337,7 +337,7 @@ def make_maddpg(
     env: EnvBase,
     cfg: MADDPGConfig,
     safety_module: nn.Module | None = None,
-    projection: tuple[TensorDictModule, float] | tuple[TensorDictModule, float, int] | None = None,
+    projection: tuple[TensorDictModule, float, int | None] | None = None,
 ) -> MADDPG:
     """Assemble MADDPG for ``env`` (its ``"agents"`` group, README "Data contract").
 
@@ -345,10 +345,10 @@ def make_maddpg(
         safety_module: if given (a :func:`~safe_marl.safety.make_safety_module`), the *loss*
             differentiates through it: the critic sees, and the actor's gradient flows through,
             the safe action ``safety(policy(obs))``.
-        projection: ``(safety module, weight[, samples])``: the actor's loss adds ``weight``
+        projection: ``(safety module, weight, samples)``: the actor's loss adds ``weight``
             times its :func:`projection_distance` to the safe set of that safety module (which
             must not be differentiated: it is called without gradients), on the first
-            ``samples`` of each minibatch (default: all of it).
+            ``samples`` of each minibatch (``None``: all of it).
     """
     action_spec = env.full_action_spec_unbatched[GROUP, "action"]
     n_agents, act_dim = action_spec.shape
@@ -430,6 +430,6 @@ def make_maddpg(
     )
     projected = None
     if projection is not None:
-        target, _, *samples = projection
-        projected = make_projection(policy, target, *samples)
+        target, _, samples = projection
+        projected = make_projection(policy, target, samples)
     return MADDPG(policy, explore, loss, target_updater, optimiser, update, projected)

@@ -49,7 +49,6 @@ from safe_marl.safety import CBFSafetyFilter
 from safe_marl.safety.constraints import BarrierConfig
 from safe_marl.safety.qp import solve_safety_qp
 from safe_marl.safety.reference import solve_reference
-from safe_marl.training import train
 
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
@@ -430,6 +429,8 @@ def bench_training(experiments: list[str], episodes: int, full_run: bool) -> lis
     """Frames and gradient updates per second of short runs, and a cProfile of where the wall
     time goes; with ``full_run`` the wall time and peak resident memory of whole default runs
     (and of the swarm's)."""
+    from safe_marl.training import train
+
     out = []
     for experiment in experiments:
         cfg = _config(
