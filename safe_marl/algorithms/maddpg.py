@@ -169,7 +169,7 @@ def make_projection(
 
     def projected(batch: TensorDictBase) -> torch.Tensor:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            return safety_module(policy(batch[:samples].select(*keys))).get(action_key)
+            return safety_module(policy(batch.select(*keys)[:samples])).get(action_key)
 
     return projected
 
@@ -244,7 +244,7 @@ def make_update(
         total = losses["loss_actor"] + losses["loss_value"]
         if projection_weight:
             # the actor's forward once more: DDPGLoss does not return the action it evaluated
-            sub = batch[: len(projected)].select(*policy.in_keys)
+            sub = batch.select(*policy.in_keys)[: len(projected)]
             action = policy(sub).get(policy.out_keys[-1])
             distance = projection_distance(action, projected)
             losses.set("loss_projection", distance)
