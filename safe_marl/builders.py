@@ -29,6 +29,7 @@ def make_safety_filter(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> CBFSa
         shield_cfg.barrier,
         env_cfg.arena_half_size,
         bound=shield_cfg.bound,
+        right_hand_turn=shield_cfg.right_hand_turn,
         compile=shield_cfg.compile,
     )
 

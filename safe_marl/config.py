@@ -58,6 +58,10 @@ class ShieldConfig:
     learn_from: LearnFrom = LearnFrom.safe
     #: the actor loss differentiates through the safety layer
     differentiable: bool = False
+    #: degrees by which an agent's nominal action is turned clockwise before the projection
+    #: while it pushes into a neighbour's barrier row, so that agents that block each other pass
+    #: on their right instead of stopping (0: the plain projection of eq. 9; docs/safety.md)
+    right_hand_turn: float = 0.0
     #: run the QP search through torch.compile (faster on large batches; compiles for ~10-30 s)
     compile: bool = False
     #: use the non-cooperative barrier against the env's non-cooperative agents (false: treat

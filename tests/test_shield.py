@@ -281,3 +281,46 @@ def test_adversarial_nominal_actions_never_violate(n_agents):
     assert shielded_run["violating_agent_steps"] == 0, shielded_run
     assert shielded_run["min_gap"] > 0.075
     assert baseline["violating_agent_steps"] > 1000, baseline
+
+
+# ---------------------------------------------------------------- the right-hand turn
+def head_on(turn: float, steps: int = 150) -> tuple[float, float]:
+    """Two agents swap places along one line under a PD law through the default filter
+    (no walls, no obstacles): the distance each ends from its target and the least
+    centre-to-centre distance on the way."""
+    radius, a_max, dt, d_s = 0.05, 1.0, 0.1, 0.05
+    shield = CBFSafetyFilter(radius, a_max, BarrierConfig(d_s=d_s, dt=dt), right_hand_turn=turn)
+    target = torch.tensor([[[0.6, 0.0], [-0.6, 0.0]]])
+    p, v = -target.clone(), torch.zeros_like(target)
+    closest = float("inf")
+    for _ in range(steps):
+        nominal = clip_to_norm(4 * (target - p) - 3 * v, a_max)
+        a = shield(nominal, p, v)[0]
+        p, v = p + v * dt + a * dt**2 / 2, v + a * dt
+        closest = min(closest, float((p[0, 0] - p[0, 1]).norm()))
+    return float((target - p).norm(dim=-1).max()), closest
+
+
+def test_agents_that_block_each_other_pass_on_their_right():
+    required = 2 * 0.05 + 0.05
+    stuck, closest = head_on(turn=0.0)
+    assert stuck > 0.5 and closest >= required  # the plain projection: both stop, face to face
+    arrived, closest = head_on(turn=90.0)
+    assert arrived < 0.02 and closest >= required
+
+
+def test_the_turn_moves_only_the_point_the_qp_projects():
+    # agent 0 pushes into its neighbour's row, agent 1 moves away: only agent 0's nominal
+    # turns, and the correction is measured from the nominal the policy gave
+    shield = CBFSafetyFilter(0.05, 1.0, BarrierConfig(d_s=0.05, dt=0.1), right_hand_turn=90.0)
+    p = torch.tensor([[[0.0, 0.0], [0.16, 0.0]]])
+    nominal = torch.tensor([[[1.0, 0.0], [1.0, 0.0]]])
+    action, intervened, correction = shield(nominal, p, torch.zeros_like(p))[:3]
+    torch.testing.assert_close(action[0, 1], nominal[0, 1])
+    assert action[0, 0, 0] <= 1e-6 and action[0, 0, 1] < -0.9  # turned right, down the y axis
+    assert intervened[0, :, 0].tolist() == [True, False]
+    torch.testing.assert_close(
+        correction[0, 0], (action[0, 0] - nominal[0, 0]).norm(dim=-1, keepdim=True)
+    )
+    with pytest.raises(ValueError, match="right_hand_turn"):
+        CBFSafetyFilter(0.05, 1.0, right_hand_turn=180.0)

@@ -255,7 +255,11 @@ def liveness_configs(n_agents: int, obstacles: bool = True) -> PatrolConfig:
 
 
 def stress_configs(
-    n_agents: int, shield: bool, barrier: BarrierConfig, random_obstacles: bool = True
+    n_agents: int,
+    shield: bool,
+    barrier: BarrierConfig,
+    random_obstacles: bool = True,
+    right_hand_turn: float = ShieldConfig.right_hand_turn,
 ) -> tuple[PatrolConfig, ShieldConfig]:
     """The stress test's env (random or the paper's fixed obstacles, the last agent checks in)
     and shield."""
@@ -266,7 +270,7 @@ def stress_configs(
             random_obstacles=random_obstacles,
             start_clearance=0.05 if n_agents <= 6 else 0.02,
         ),
-        ShieldConfig(enabled=shield, barrier=barrier),
+        ShieldConfig(enabled=shield, barrier=barrier, right_hand_turn=right_hand_turn),
     )
 
 
@@ -318,6 +322,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     )
     parser.add_argument(
         "--obstacle-plane", default=BarrierConfig.obstacle_plane, help="best or centre"
+    )
+    parser.add_argument(
+        "--right-hand-turn", type=float, default=ShieldConfig.right_hand_turn, help="degrees"
     )
     parser.add_argument("--k-nearest", type=int, default=None)
     parser.add_argument("--num-envs", type=int, default=512)
@@ -374,7 +381,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for gamma, n, fixed, policy, shield in cells:
         steps = args.agent_steps if n < 16 else min(args.agent_steps, args.agent_steps_16)
         r = measure(
-            *stress_configs(n, shield, barrier(gamma), not fixed),
+            *stress_configs(n, shield, barrier(gamma), not fixed, args.right_hand_turn),
             policy,
             steps,
             args.num_envs,
@@ -409,7 +416,9 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
             for shield in ([False] if not args.no_baseline else []) + [True]:
                 r = task_cost(
                     liveness_configs(n, not args.no_obstacles),
-                    ShieldConfig(enabled=shield, barrier=barrier),
+                    ShieldConfig(
+                        enabled=shield, barrier=barrier, right_hand_turn=args.right_hand_turn
+                    ),
                     policy,
                     args.episodes,
                     seed=args.seed,

@@ -55,6 +55,9 @@ class CBFSafetyFilter(nn.Module):
         arena_half_size: square wall ``[-L, L]^d`` or ``None`` for no walls.
         action_scale, drag: the dynamics above.
         bound: ``"norm"`` (the paper) or ``"box"``.
+        right_hand_turn: degrees by which an agent's nominal action is turned clockwise (in
+            the x-y plane) before the projection while it pushes into a neighbour's row
+            (:func:`turned_right`; 0: the plain projection of eq. 9).
         compile: build the rows and solve the QP through ``torch.compile`` (see
             :func:`solve_safety_qp`).
     """
@@ -68,9 +71,12 @@ class CBFSafetyFilter(nn.Module):
         action_scale: float = 1.0,
         drag: float = 0.0,
         bound: str = "norm",
+        right_hand_turn: float = 0.0,
         compile: bool = False,
     ) -> None:
         super().__init__()
+        if not 0 <= right_hand_turn < 180:
+            raise ValueError(f"right_hand_turn must be in [0, 180) degrees, got {right_hand_turn}")
         if not a_max > 0 or not action_scale > 0 or drag < 0 or agent_radius < 0:
             raise ValueError(
                 "CBFSafetyFilter needs a_max > 0, action_scale > 0, drag >= 0, "
@@ -88,6 +94,7 @@ class CBFSafetyFilter(nn.Module):
             )
         self.arena_half_size = arena_half_size
         self.action_scale, self.drag, self.bound = action_scale, drag, bound
+        self.right_hand_turn = math.radians(right_hand_turn)
         self.compile = compile
 
     @classmethod
@@ -174,18 +181,21 @@ class CBFSafetyFilter(nn.Module):
             if self.compile
             else (_searched_instances, _agent_outputs)
         )
-        prepared, weight, out_of_domain, degenerate, solution, fix, result = searched(
+        nominal, prepared, weight, out_of_domain, degenerate, solution, fix, result = searched(
             action.reshape(envs, n, d), state, self, dtype, self.compile, tuple(batch)
         )
         if not fix.any():  # the usual step: the pass's outputs are final
             return result
         k_lin = len(weight)
         solution = repaired(solution, prepared, fix, k_lin, weight, compile=self.compile)
-        return outputs(solution, prepared, k_lin, degenerate, out_of_domain, tuple(batch), dtype)
+        return outputs(
+            solution, nominal, prepared, k_lin, degenerate, out_of_domain, tuple(batch), dtype
+        )
 
 
 def _agent_outputs(
     solution: Sequence[Tensor],
+    nominal: Tensor,
     prepared: Sequence[Tensor],
     k_lin: int,
     degenerate: Tensor,
@@ -196,10 +206,10 @@ def _agent_outputs(
     """:meth:`CBFSafetyFilter.forward`'s outputs, each ``[*B, n, ...]``, from the repaired
     solution's agent-major fields (instance ``i * envs + e``: action ``[N, d]``, flags ``[N]``)
     of the ``prepared`` instances and ``out_of_domain`` ``[n, envs]``, every action within the
-    bound (:func:`~safe_marl.safety.qp.solver.bounded`): one graph under ``compile``."""
+    bound (:func:`~safe_marl.safety.qp.solver.bounded`), corrections measured from ``nominal``
+    ``[d, N]``: one graph under ``compile``."""
     action, infeasible, active_rows, _, _ = solution
     action, flagged = bounded(action, prepared, k_lin, degenerate)
-    nominal = prepared[0]
     n = out_of_domain.shape[0]
     # component-first norms: a norm over a trailing dimension of 2 is scalar code
     correction = norm(action.T - nominal)
@@ -225,35 +235,60 @@ def _searched_instances(
     dtype: torch.dtype,
     compile: bool,
     batch: tuple[int, ...],
-) -> tuple[tuple[Tensor, ...], Tensor, Tensor, Tensor, list[Tensor], Tensor, tuple[Tensor, ...]]:
+) -> tuple[
+    Tensor, tuple[Tensor, ...], Tensor, Tensor, Tensor, list[Tensor], Tensor, tuple[Tensor, ...]
+]:
     """:func:`_prepared_instances` and the solver's pass over them
     (:func:`~safe_marl.safety.qp.solver.batch_pass`, its search unrolled when ``compile``d and
     small): the solution's fields, the instances to solve again
     (:func:`~safe_marl.safety.qp.solver.to_repair`) and :func:`_agent_outputs` of the pass,
     final when there are none. One graph under ``compile``."""
-    prepared, weight, out_of_domain, degenerate = _prepared_instances(action, state, shield, dtype)
+    nominal, prepared, weight, out_of_domain, degenerate = _prepared_instances(
+        action, state, shield, dtype
+    )
     k_lin = len(weight)
     unroll = compile and unrolls(k_lin, action.shape[-1], shield.bound)
     *solution, repair = batch_pass(*prepared, unroll=unroll)
     fix = to_repair(solution[0], repair, prepared, k_lin, degenerate)
-    result = _agent_outputs(solution, prepared, k_lin, degenerate, out_of_domain, batch, dtype)
-    return prepared, weight, out_of_domain, degenerate, solution, fix, result
+    result = _agent_outputs(
+        solution, nominal, prepared, k_lin, degenerate, out_of_domain, batch, dtype
+    )
+    return nominal, prepared, weight, out_of_domain, degenerate, solution, fix, result
 
 
 def _prepared_instances(
     action: Tensor, state: SafetyState, shield: CBFSafetyFilter, dtype: torch.dtype
-) -> tuple[tuple[Tensor, ...], Tensor, Tensor, Tensor]:
-    """:func:`_qp_instances` as the solver's search reads them
-    (:func:`~safe_marl.safety.qp.prepare_instances`), their relaxation weights,
+) -> tuple[Tensor, tuple[Tensor, ...], Tensor, Tensor, Tensor]:
+    """The nominal actions ``[d, N]`` and :func:`_qp_instances` as the solver's search reads
+    them (:func:`~safe_marl.safety.qp.prepare_instances`), their relaxation weights,
     ``out_of_domain`` and the degenerate instances: one graph under ``compile``."""
-    u, A, b, weight, out_of_domain = _qp_instances(action, state, shield, dtype)
+    nominal, A, b, weight, out_of_domain = _qp_instances(action, state, shield, dtype)
+    u = nominal
+    if shield.right_hand_turn and state.position.shape[1] > 1:
+        neighbours = state.position.shape[1] - 1  # the first rows (component_rows)
+        u = turned_right(nominal, A[:, :neighbours], b[:neighbours], shield.right_hand_turn)
     radius = u.new_full(u.shape[1:], shield.a_max)
     return (
+        nominal,
         prepare_instances(u, A, b, None, radius, shield.bound),
         weight,
         out_of_domain,
         degenerate_instances(u, A, b, radius),
     )
+
+
+def turned_right(u: Tensor, A: Tensor, b: Tensor, angle: float) -> Tensor:
+    """Nominal actions ``u`` ``[d, N]`` turned clockwise by ``angle`` (radians, in the plane of
+    the first two components) where they violate one of the rows ``A u <= b`` (``[d, k, N]``,
+    ``[k, N]``: the neighbours'). Two agents pushing into each other both turn to their right
+    and pass; an agent whose way is blocked slides around instead of stopping (the right-hand
+    rule against deadlocks of multi-robot CBFs, Wang, Ames and Egerstedt 2017). The rows of the
+    QP are unchanged, so is what the shield guarantees; the turned action is only the point the
+    QP projects."""
+    pushes = (dot(A, u.unsqueeze(1)) - b).amax(0) > 0
+    c, s = math.cos(angle), math.sin(angle)
+    turned = torch.stack([c * u[0] + s * u[1], c * u[1] - s * u[0], *u[2:]])
+    return torch.where(pushes, turned, u)
 
 
 def _qp_instances(
