@@ -289,7 +289,7 @@ def head_on(turn: float, steps: int = 150) -> tuple[float, float]:
     (no walls, no obstacles): the distance each ends from its target and the least
     centre-to-centre distance on the way."""
     radius, a_max, dt, d_s = 0.05, 1.0, 0.1, 0.05
-    shield = CBFSafetyFilter(radius, a_max, BarrierConfig(d_s=d_s, dt=dt), right_hand_turn=turn)
+    shield = CBFSafetyFilter.for_env(dt, a_max, radius, d_s, right_hand_turn=turn)
     target = torch.tensor([[[0.6, 0.0], [-0.6, 0.0]]])
     p, v = -target.clone(), torch.zeros_like(target)
     closest = float("inf")

@@ -106,19 +106,27 @@ class CBFSafetyFilter(nn.Module):
         d_s: float,
         arena_half_size: float | None = None,
         bound: str = "norm",
+        right_hand_turn: float = 0.0,
         **barrier: object,
     ) -> CBFSafetyFilter:
         """The filter for an env of double-integrator agents stepped every ``dt`` with actions
         bounded by ``a_max`` (``bound``): what depends on them is derived, the barrier's ``dt``
         and, for the continuous-time barriers, the sampled-data margin (with a box bound, of the
-        corner acceleration ``sqrt(d) a_max``; ``d = 2`` assumed). ``barrier`` holds any other
-        :class:`BarrierConfig` setting."""
+        corner acceleration ``sqrt(d) a_max``; ``d = 2`` assumed). ``right_hand_turn`` as in the
+        constructor; ``barrier`` holds any other :class:`BarrierConfig` setting."""
         kind = str(barrier.get("barrier", BarrierConfig.barrier))
         corner = a_max * (2**0.5 if bound == "box" else 1.0)
         config = BarrierConfig(
             d_s=d_s, dt=dt, margin=sampled_data_margin(kind, corner, dt), **barrier
         )
-        return cls(agent_radius, a_max, config, arena_half_size, bound=bound)
+        return cls(
+            agent_radius,
+            a_max,
+            config,
+            arena_half_size,
+            bound=bound,
+            right_hand_turn=right_hand_turn,
+        )
 
     def forward(
         self,
