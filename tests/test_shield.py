@@ -324,3 +324,7 @@ def test_the_turn_moves_only_the_point_the_qp_projects():
     )
     with pytest.raises(ValueError, match="right_hand_turn"):
         CBFSafetyFilter(0.05, 1.0, right_hand_turn=180.0)
+    with pytest.raises(ValueError, match="right_hand_turn with k_nearest"):
+        CBFSafetyFilter(
+            0.05, 1.0, BarrierConfig(barrier="inverse", k_nearest=4), right_hand_turn=90
+        )

@@ -57,7 +57,7 @@ class CBFSafetyFilter(nn.Module):
         bound: ``"norm"`` (the paper) or ``"box"``.
         right_hand_turn: degrees by which an agent's nominal action is turned clockwise (in
             the x-y plane) before the projection while it pushes into a neighbour's row
-            (:func:`turned_right`; 0: the plain projection of eq. 9).
+            (:func:`turned_right`; 0: the plain projection of eq. 9). Not with ``k_nearest``.
         compile: build the rows and solve the QP through ``torch.compile`` (see
             :func:`solve_safety_qp`).
     """
@@ -91,6 +91,11 @@ class CBFSafetyFilter(nn.Module):
                 "k_nearest with barrier='discrete': each pair splits its gap, so both agents must "
                 "see each other, which keeping only the k nearest does not ensure (unsafe); use "
                 "sensing_radius, or barrier='inverse'"
+            )
+        if right_hand_turn and b.k_nearest is not None:
+            raise ValueError(
+                "right_hand_turn with k_nearest: the turn reads each neighbour's row, which "
+                "keeping only the k nearest entities reorders; use sensing_radius"
             )
         self.arena_half_size = arena_half_size
         self.action_scale, self.drag, self.bound = action_scale, drag, bound
