@@ -99,7 +99,7 @@ class CBFSafetyFilter(nn.Module):
             )
         self.arena_half_size = arena_half_size
         self.action_scale, self.drag, self.bound = action_scale, drag, bound
-        self.right_hand_turn = math.radians(right_hand_turn)
+        self.turn_radians = math.radians(right_hand_turn)
         self.compile = compile
 
     @classmethod
@@ -277,9 +277,9 @@ def _prepared_instances(
     ``out_of_domain`` and the degenerate instances: one graph under ``compile``."""
     nominal, A, b, weight, out_of_domain = _qp_instances(action, state, shield, dtype)
     u = nominal
-    if shield.right_hand_turn and state.position.shape[1] > 1:
+    if shield.turn_radians and state.position.shape[1] > 1:
         neighbours = state.position.shape[1] - 1  # the first rows (component_rows)
-        u = turned_right(nominal, A[:, :neighbours], b[:neighbours], shield.right_hand_turn)
+        u = turned_right(nominal, A[:, :neighbours], b[:neighbours], shield.turn_radians)
     radius = u.new_full(u.shape[1:], shield.a_max)
     return (
         nominal,
