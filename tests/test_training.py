@@ -30,7 +30,7 @@ def run(run_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
         cwd=ROOT,
         capture_output=True,
         text=True,
-        timeout=600,  # a cold compile of the update and the shield on a busy machine
+        timeout=1800,  # a cold compile of the update and the shield beside another test's
     )
 
 

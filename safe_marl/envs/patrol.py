@@ -10,7 +10,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from safe_marl.compiling import compiled
+from safe_marl.compiling import compiled, dynamic_batch
 from safe_marl.components import (
     clip_to_norm,
     component_first,
@@ -273,15 +273,28 @@ class PatrolEnv(EnvBase):
         # onto the bound in the action's own precision: a huge float64 action is inf in float32
         return clip_to_norm(action, self.config.a_max).to(self.position.dtype)
 
+    def _batched_state(self) -> tuple[torch.Tensor, ...]:
+        """The state tensors whose first dimension is the env batch."""
+        return (
+            self.position,
+            self.velocity,
+            self.target,
+            self.obstacle_position,
+            self.obstacle_radius,
+        )
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         cfg = self.config
         scripted = self._scripted_acceleration() if cfg.noncooperative_agents else None
+        action = self._validated_action(tensordict)
+        if cfg.compile:
+            dynamic_batch((*self._batched_state(), action, scripted))
         step = self._transition(
             cfg,
             self.position,
             self.velocity,
             self.target,
-            self._validated_action(tensordict),
+            action,
             scripted,
             self.is_noncooperative,
             self.obstacle_position,
@@ -341,6 +354,8 @@ class PatrolEnv(EnvBase):
         cfg = self.config
         if gaps is None:
             gaps = arena_gaps(cfg, self.position, self.obstacle_position, self.obstacle_radius)
+        if cfg.compile:
+            dynamic_batch((*self._batched_state(), *gaps))
         observation, min_gap, hit_agent, hit_obstacle, hit_wall, pairs = self._sense(
             cfg,
             self.position,

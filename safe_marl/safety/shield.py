@@ -18,7 +18,7 @@ from torch import Tensor, nn
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import CatFrames, Compose, Transform, UnsqueezeTransform
 
-from safe_marl.compiling import compiled
+from safe_marl.compiling import compiled, dynamic_batch
 from safe_marl.components import clip_to_norm, dot, norm, to_components
 from safe_marl.safety.constraints import (
     BarrierConfig,
@@ -189,21 +189,23 @@ class CBFSafetyFilter(nn.Module):
                 if x is not None and x.dim() > 3
             }
         )
+        action = action.reshape(envs, n, d)
         searched, outputs = (
             (compiled(_searched_instances), compiled(_agent_outputs))
             if self.compile
             else (_searched_instances, _agent_outputs)
         )
+        if self.compile:
+            dynamic_batch((action, *state))
         nominal, prepared, weight, out_of_domain, degenerate, solution, fix, result = searched(
-            action.reshape(envs, n, d), state, self, dtype, self.compile, tuple(batch)
+            action, state, self, dtype, self.compile
         )
-        if not fix.any():  # the usual step: the pass's outputs are final
-            return result
-        k_lin = len(weight)
-        solution = repaired(solution, prepared, fix, k_lin, weight, compile=self.compile)
-        return outputs(
-            solution, nominal, prepared, k_lin, degenerate, out_of_domain, tuple(batch), dtype
-        )
+        if fix.any():  # rare: the pass's outputs are final on the usual step
+            k_lin = len(weight)
+            solution = repaired(solution, prepared, fix, k_lin, weight, compile=self.compile)
+            result = outputs(solution, nominal, prepared, k_lin, degenerate, out_of_domain, dtype)
+        # the env batch is restored outside the graphs, which then serve every batch shape
+        return tuple(x.view(*batch, *x.shape[1:]) for x in result)
 
 
 def _agent_outputs(
@@ -213,10 +215,9 @@ def _agent_outputs(
     k_lin: int,
     degenerate: Tensor,
     out_of_domain: Tensor,
-    batch: tuple[int, ...],
     dtype: torch.dtype,
 ) -> tuple[Tensor, ...]:
-    """:meth:`CBFSafetyFilter.forward`'s outputs, each ``[*B, n, ...]``, from the repaired
+    """:meth:`CBFSafetyFilter.forward`'s outputs, each ``[envs, n, ...]``, from the repaired
     solution's agent-major fields (instance ``i * envs + e``: action ``[N, d]``, flags ``[N]``)
     of the ``prepared`` instances and ``out_of_domain`` ``[n, envs]``, every action within the
     bound (:func:`~safe_marl.safety.qp.solver.bounded`), corrections measured from ``nominal``
@@ -228,8 +229,8 @@ def _agent_outputs(
     correction = norm(action.T - nominal)
     intervened = correction > 1e-6 * (1 + norm(nominal))
 
-    def per_agent(x: Tensor) -> Tensor:  # [n * envs, ...] agent-major -> [*B, n, ...]
-        return x.view(n, -1, *x.shape[1:]).transpose(0, 1).reshape(*batch, n, -1)
+    def per_agent(x: Tensor) -> Tensor:  # [n * envs, ...] agent-major -> [envs, n, ...]
+        return x.view(n, -1, *x.shape[1:]).transpose(0, 1).reshape(-1, n, x[0].numel())
 
     return (
         per_agent(action).to(dtype),
@@ -247,7 +248,6 @@ def _searched_instances(
     shield: CBFSafetyFilter,
     dtype: torch.dtype,
     compile: bool,
-    batch: tuple[int, ...],
 ) -> tuple[
     Tensor, tuple[Tensor, ...], Tensor, Tensor, Tensor, list[Tensor], Tensor, tuple[Tensor, ...]
 ]:
@@ -263,9 +263,7 @@ def _searched_instances(
     unroll = compile and unrolls(k_lin, action.shape[-1], shield.bound)
     *solution, repair = batch_pass(*prepared, unroll=unroll)
     fix = to_repair(solution[0], repair, prepared, k_lin, degenerate)
-    result = _agent_outputs(
-        solution, nominal, prepared, k_lin, degenerate, out_of_domain, batch, dtype
-    )
+    result = _agent_outputs(solution, nominal, prepared, k_lin, degenerate, out_of_domain, dtype)
     return nominal, prepared, weight, out_of_domain, degenerate, solution, fix, result
 
 
