@@ -42,7 +42,9 @@ class PatrolEnv(EnvBase):
 
     Args:
         num_envs: number of parallel arenas.
-        config: task constants; keyword arguments override its fields.
+        config: task constants; keyword arguments override its fields, except ``compile``,
+            which TorchRL's ``EnvBase`` takes for itself (``EnvBase.compile``): the env's own
+            compiled step is ``config=PatrolConfig(compile=True)``.
         device: where every tensor lives.
         seed: seed of the env's own ``torch.Generator``.
     """
