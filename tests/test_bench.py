@@ -13,14 +13,10 @@ from safe_marl.experiments import bench
 pytestmark = pytest.mark.slow  # the bench runs every part once
 
 
-#: the training part runs in tests/test_bench_training.py, on the other test worker
-PARTS = [part for part in bench.TABLES if part != "training"]
-
-
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory) -> tuple[dict, dict]:
     out = tmp_path_factory.mktemp("bench") / "bench.json"
-    result = bench.main(["--quick", "--parts", *PARTS, "--out", str(out)])
+    result = bench.main(["--quick", "--out", str(out)])
     return result, json.loads(out.read_text())
 
 
@@ -31,8 +27,8 @@ def _positive(x: float) -> bool:
 def test_json_is_the_printed_result(quick) -> None:
     result, written = quick
     assert written["quick"] is True and "torch" in written["hardware"]
-    assert set(written) >= set(PARTS) and "training" not in written
-    assert written["part_hardware"] == dict.fromkeys(PARTS, written["hardware"])
+    assert set(written) >= {"shield", "env", "scaling", "update", "collection", "training"}
+    assert written["part_hardware"] == dict.fromkeys(bench.TABLES, written["hardware"])
     assert written["shield"] == json.loads(json.dumps(result["shield"], default=str))
 
 
@@ -82,6 +78,18 @@ def test_scaling_rows(quick) -> None:
     for r in rows:
         for key in ("shield_us_per_agent", "env_us_per_agent", "env_shield_us_per_agent"):
             assert _positive(r[key]), key
+
+
+def test_training_rows(quick) -> None:
+    rows = {r["experiment"]: r for r in quick[1]["training"]}
+    assert set(rows) == {"patrol_cbf", "patrol_maddpg"}
+    for r in rows.values():
+        assert _positive(r["frames_per_s"]) and _positive(r["updates_per_s"])
+        for share in bench.PROFILE_SHARES:
+            assert 0 <= r[share] <= 1, share
+        assert r["collection"] + r["optimisation"] + r["replay buffer"] <= 1.05
+    assert rows["patrol_cbf"]["shield (in collection)"] > 0
+    assert rows["patrol_maddpg"]["shield (in collection)"] == 0
 
 
 def test_update_rows(quick) -> None:

@@ -1,7 +1,7 @@
 """Benchmarks, measured side by side in one process (warm-up, repeats, median).
 
     python -m safe_marl.experiments.bench                          # every part, full sizes
-    python -m safe_marl.experiments.bench --quick                  # about a minute
+    python -m safe_marl.experiments.bench --quick                  # small sizes, same compiles
     python -m safe_marl.experiments.bench --parts shield scaling   # some parts
 
 Parts: ``shield`` (our batched QP next to per-instance ``qpsolvers`` backends and the batched
@@ -734,7 +734,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description="safe_marl benchmarks")
     parts = list(TABLES)
     parser.add_argument("--parts", nargs="+", default=parts, choices=parts)
-    parser.add_argument("--quick", action="store_true", help="small sizes, about a minute")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="small sizes; the compiles stay (~30 min with an empty inductor cache)",
+    )
     parser.add_argument(
         "--full-run",
         action="store_true",
