@@ -3,14 +3,23 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
-from tensordict import NestedKey
+import torch
+from tensordict import NestedKey, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 
+from safe_marl.algorithms.maddpg import SAFE_SET_KEYS
 from safe_marl.config import ShieldConfig
 from safe_marl.envs import PatrolConfig, PatrolEnv
-from safe_marl.safety import CBFSafetyFilter, CBFShield, delayed_states, make_safety_module
+from safe_marl.safety import (
+    CBFSafetyFilter,
+    CBFShield,
+    delayed_states,
+    filter_keys,
+    make_safety_module,
+)
 
 #: the neighbours' accelerations ``cooperation="observed"`` reads: last step's applied ones
 NEIGHBOUR_ACCELERATION = ("agents", "applied_acceleration")
@@ -64,15 +73,32 @@ def make_env(
 
 def make_shield_module(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> TensorDictModule:
     """The same safety layer as a ``TensorDictModule`` on batches (differentiable: the actor
-    loss may train through it; the projection loss calls it without gradients)."""
+    loss may train through it)."""
     return make_safety_module(
         make_safety_filter(env_cfg, shield_cfg), **shield_state_keys(env_cfg, shield_cfg)
     )
 
 
-def make_projection_target(env_cfg: PatrolConfig, shield_cfg: ShieldConfig) -> TensorDictModule:
-    """The safety layer the projection loss measures the actor's distance to: the shield's,
-    with every required distance ``shield_cfg.projection_margin`` larger."""
+def make_safe_set_rows(
+    env_cfg: PatrolConfig, shield_cfg: ShieldConfig
+) -> Callable[[TensorDictBase], TensorDictBase]:
+    """What the projection loss measures the actor's distance to, written into collected
+    transitions at :data:`~safe_marl.algorithms.maddpg.SAFE_SET_KEYS`: the shield's rows at each
+    transition's state (:meth:`~safe_marl.safety.CBFSafetyFilter.rows`), every required
+    distance ``shield_cfg.projection_margin`` larger. Once per transition, not per replay."""
     barrier = shield_cfg.barrier
     tighter = dataclasses.replace(barrier, margin=barrier.margin + shield_cfg.projection_margin)
-    return make_shield_module(env_cfg, dataclasses.replace(shield_cfg, barrier=tighter))
+    safety_filter = make_safety_filter(
+        env_cfg, dataclasses.replace(shield_cfg, barrier=tighter, compile=False)
+    )
+    state_keys, _ = filter_keys(**shield_state_keys(env_cfg, shield_cfg))
+    del state_keys["action"]
+
+    def with_safe_set(transitions: TensorDictBase) -> TensorDictBase:
+        with torch.no_grad():
+            rows = safety_filter.rows(**{k: transitions.get(v) for k, v in state_keys.items()})
+        for key, value in zip(SAFE_SET_KEYS, rows, strict=True):
+            transitions.set(key, value)
+        return transitions
+
+    return with_safe_set

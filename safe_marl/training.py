@@ -20,10 +20,10 @@ from torchrl.record.loggers import Logger, get_logger
 from tqdm import tqdm
 
 from safe_marl.algorithms import make_maddpg
-from safe_marl.algorithms.maddpg import make_multi_step
+from safe_marl.algorithms.maddpg import SAFE_SET_KEYS, ProjectionLoss, make_multi_step
 from safe_marl.builders import (
     make_env,
-    make_projection_target,
+    make_safe_set_rows,
     make_shield_module,
     shield_state_keys,
 )
@@ -44,10 +44,11 @@ def save_atomically(obj: object, path: Path) -> None:
 
 
 def _replay_keys(cfg: Config) -> list[NestedKey]:
-    """What a transition keeps: observations, action, reward, done flags, and the safety state
-    when the loss uses the safety layer (differentiated or for the projection loss)."""
+    """What a transition keeps: observations, action, reward, done flags, the safety state when
+    the loss differentiates through the safety layer and the safe set for the projection loss."""
     state: list[NestedKey] = [("agents", "observation")]
-    if cfg.shield.enabled and (cfg.shield.differentiable or cfg.shield.projection_loss):
+    safe_set = list(SAFE_SET_KEYS) if _projection(cfg) is not None else []
+    if cfg.shield.enabled and cfg.shield.differentiable:
         state += [
             ("agents", "position"),
             ("agents", "velocity"),
@@ -57,11 +58,19 @@ def _replay_keys(cfg: Config) -> list[NestedKey]:
         ]
     return [
         *state,
+        *safe_set,
         ("agents", "action"),
         *([("agents", "steps_to_next_obs")] if cfg.algorithm.n_steps > 1 else []),
         *(("next", *key) for key in state),
         *(("next", "agents", k) for k in ("reward", "done", "terminated")),
     ]
+
+
+def _projection(cfg: Config) -> ProjectionLoss | None:
+    """The projection loss the shield's settings ask for, if any."""
+    if not (cfg.shield.enabled and cfg.shield.projection_loss):
+        return None
+    return ProjectionLoss(cfg.shield.projection_loss, cfg.env.a_max, cfg.shield.projection_samples)
 
 
 def _fingerprint(cfg: Config) -> dict:
@@ -203,15 +212,11 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     final evaluation's trajectories into ``run_dir``. Returns summary numbers."""
     torch.manual_seed(cfg.seed)
     env = make_env(cfg.env, cfg.shield, cfg.train.num_envs, cfg.seed, cfg.device)
-    safety = projection = None
+    safety = None
     if cfg.shield.enabled and cfg.shield.differentiable:
         safety = make_shield_module(cfg.env, cfg.shield)
-    if cfg.shield.enabled and cfg.shield.projection_loss:
-        projection = (
-            make_projection_target(cfg.env, cfg.shield),
-            cfg.shield.projection_loss,
-            cfg.shield.projection_samples,
-        )
+    projection = _projection(cfg)
+    with_safe_set = None if projection is None else make_safe_set_rows(cfg.env, cfg.shield)
     algo = make_maddpg(env, cfg.algorithm, safety, projection)
 
     start_episode, collisions = 0, 0
@@ -295,6 +300,8 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                         cfg.shield.correction_penalty_power,
                     ),
                 )
+            if with_safe_set is not None:
+                batch = with_safe_set(batch)
             if cfg.algorithm.n_steps > 1:
                 batch = n_step(batch)
             transitions = batch.reshape(-1).select(*keys)

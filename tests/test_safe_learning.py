@@ -4,8 +4,13 @@ import torch
 from tensordict.nn import TensorDictModule
 from test_configs import composed
 
-from safe_marl.algorithms.maddpg import make_maddpg, make_projection, projection_distance
-from safe_marl.builders import make_env, make_projection_target, make_shield_module
+from safe_marl.algorithms.maddpg import (
+    SAFE_SET_KEYS,
+    ProjectionLoss,
+    make_maddpg,
+    projection_distance,
+)
+from safe_marl.builders import make_env, make_safe_set_rows, make_shield_module
 from safe_marl.config import ShieldConfig
 from safe_marl.envs import PatrolEnv
 from safe_marl.training import evaluations, penalised
@@ -58,11 +63,12 @@ def test_the_projection_loss_teaches_the_actor_what_the_shield_lets_through():
     batch["agents", "velocity"][..., 0] = 0.5
     with torch.no_grad():
         algo.policy.module[0].module.biases[-1][..., 0] += 3.0  # tanh(3) ~ full thrust along +x
-    projected = make_projection(algo.policy, make_shield_module(cfg.env, cfg.shield))
+    batch = make_safe_set_rows(cfg.env, cfg.shield)(batch)
+    projection = ProjectionLoss(10.0, cfg.env.a_max)
 
     def distance() -> torch.Tensor:
         action = algo.policy(batch.select(("agents", "observation")))["agents", "action"]
-        return projection_distance(action, projected(batch))
+        return projection_distance(action, projection.target(batch, action))
 
     before = float(distance().detach())
     optimiser = torch.optim.Adam(algo.policy.parameters(), 1e-2)
@@ -73,26 +79,51 @@ def test_the_projection_loss_teaches_the_actor_what_the_shield_lets_through():
     assert before > 0.5 and float(distance()) < 0.05 * before
 
 
+def _shielded_transitions(cfg, envs: int = 16, steps: int = 5):
+    env = make_env(cfg.env, cfg.shield, envs, 0)
+    with torch.no_grad():
+        batch = env.rollout(steps, break_when_any_done=False).reshape(-1)
+    return env, make_safe_set_rows(cfg.env, cfg.shield)(batch)
+
+
+def test_the_safe_set_a_transition_carries_is_the_one_its_shield_projects_onto():
+    # the rows written once per transition: projecting a nominal action onto them gives the
+    # shield's safe action for it at that state (actions within the bound, which the shield
+    # would first clip to)
+    torch.manual_seed(0)
+    cfg = composed("+experiment=patrol_cbf", "shield.compile=false")
+    _, batch = _shielded_transitions(cfg, steps=20)
+    A, b, weight = (batch.get(key) for key in SAFE_SET_KEYS)
+    assert A.shape[:-2] == b.shape[:-1] == (len(batch), 2) and A.shape[-1] == 2
+    nominal = torch.nn.functional.normalize(torch.randn(len(batch), 2, 2), dim=-1)
+    nominal = nominal * torch.rand(len(batch), 2, 1)
+    shielded = make_shield_module(cfg.env, cfg.shield)(
+        batch.clone().set(("agents", "action"), nominal)
+    )
+    assert shielded["agents", "shield_intervened"].float().mean() > 0.05  # the rows bind
+    projected = ProjectionLoss(10.0, cfg.env.a_max).target(batch, nominal)
+    torch.testing.assert_close(projected, shielded["agents", "action"], atol=1e-5, rtol=0)
+
+
 def test_the_projection_loss_on_a_minibatchs_first_samples():
     # shield.projection_samples: the QP runs on the first samples only; their safe actions are
-    # those the whole minibatch's projection gives them, and the update takes them as its target
+    # those the whole minibatch's projection gives them, and the update's projection term is
+    # the first 8 actions' distance to them
     torch.manual_seed(0)
     cfg = composed("+experiment=patrol_cbf", "shield.compile=false", "algorithm.compile=false")
-    env = make_env(cfg.env, cfg.shield, 16, 0)
+    env, batch = _shielded_transitions(cfg)
+    batch["agents", "velocity"][..., 0] = 1.0  # everyone toward the +x wall: it binds
+    batch = make_safe_set_rows(cfg.env, cfg.shield)(batch)
+    projection = ProjectionLoss(10.0, cfg.env.a_max, 8)
+    algo = make_maddpg(env, cfg.algorithm, projection=projection)
     with torch.no_grad():
-        batch = env.rollout(5, break_when_any_done=False).reshape(-1)
-    shield = make_shield_module(cfg.env, cfg.shield)
-    algo = make_maddpg(env, cfg.algorithm, projection=(shield, 10.0, 8))
-    whole = make_projection(algo.policy, shield)(batch)
-    first = algo.projection(batch)
-    assert first.shape == (8, *whole.shape[1:])
-    torch.testing.assert_close(first, whole[:8])
-    # the update's projection term is the distance of the first 8 actions to the given targets
-    target = first + 0.5
-    with torch.no_grad():
-        action = algo.policy(batch[:8].select(("agents", "observation")))["agents", "action"]
-        expected = projection_distance(action, target)
-    losses = algo.update(batch.clone(), target)
+        algo.policy.module[0].module.biases[-1][..., 0] += 3.0  # full thrust along +x
+        action = algo.policy(batch.select(("agents", "observation")))["agents", "action"]
+    first = projection.target(batch, action[:8])
+    torch.testing.assert_close(first, projection.target(batch, action)[:8])
+    expected = projection_distance(action[:8], first)
+    assert expected > 0.01
+    losses = algo.update(batch.clone())
     torch.testing.assert_close(losses["loss_projection"], expected)
 
 
@@ -113,7 +144,8 @@ def test_the_projection_margin_aims_inside_the_shields_safe_set():
     batch["agents", "action"] = torch.tensor([1.0, 0.0]).expand(32, 2, 2).clone()
     shield = make_shield_module(cfg.env, cfg.shield)
     own = shield(batch.clone())["agents", "action"]
-    target = make_projection_target(cfg.env, cfg.shield)(batch.clone())["agents", "action"]
+    with_safe_set = make_safe_set_rows(cfg.env, cfg.shield)(batch.clone())
+    target = ProjectionLoss(10.0, cfg.env.a_max).target(with_safe_set, batch["agents", "action"])
     braked = (own[..., 0] < 1 - 1e-3) & (own[..., 0] > -1 + 1e-3)  # the row binds, unsaturated
     assert braked.sum() > 10 and (target[..., 0][braked] < own[..., 0][braked] - 1e-3).all()
     through = shield(batch.clone().set(("agents", "action"), target))

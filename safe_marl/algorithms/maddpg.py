@@ -10,17 +10,17 @@ from __future__ import annotations
 import inspect
 from collections import Counter
 from collections.abc import Callable
-from contextlib import nullcontext
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from enum import StrEnum
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
-from torch import nn
+from torch import Tensor, nn
 from torchrl.data import ReplayBuffer
 from torchrl.data.postprocs import MultiStep
-from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
+from torchrl.envs import EnvBase
 from torchrl.modules import (
     AdditiveGaussianModule,
     MultiAgentMLP,
@@ -32,6 +32,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from safe_marl.algorithms.networks import BatchedMLP
 from safe_marl.checks import choice, require_finite
+from safe_marl.safety.qp import solve_safety_qp
 
 GROUP = "agents"
 
@@ -128,12 +129,8 @@ class MADDPG:
     target_updater: SoftUpdate
     optimiser: torch.optim.Optimizer
 
-    #: one gradient step on a sampled batch and, with the projection loss, the safe actions of
-    #: its first samples; returns the losses (:func:`make_update`)
-    update: Callable[[TensorDictBase, torch.Tensor | None], TensorDictBase]
-    #: the safe action of the current actor on a batch's first samples (:func:`make_projection`),
-    #: for the projection loss; ``None``: no projection loss
-    projection: Callable[[TensorDictBase], torch.Tensor] | None = None
+    #: one gradient step on a sampled batch; returns the losses (:func:`make_update`)
+    update: Callable[[TensorDictBase], TensorDictBase]
 
     def learn(self, replay: ReplayBuffer, updates: int, batch_size: int) -> TensorDictBase:
         """``updates`` gradient steps on minibatches of ``replay``; returns the last losses.
@@ -142,36 +139,44 @@ class MADDPG:
         so this is the same distribution as one draw per step, with one call's overhead."""
         batches = replay.sample(updates * batch_size).reshape(updates, batch_size)
         for batch in batches.unbind(0):
-            projected = None if self.projection is None else self.projection(batch)
-            losses = self.update(batch, projected)
+            losses = self.update(batch)
         return losses
 
 
-def projection_distance(action: torch.Tensor, projected: torch.Tensor) -> torch.Tensor:
-    """The projection loss (beyond the paper): ``mean ||u - P(u)||^2`` over agents and samples,
-    with ``P(u)`` the shield's safe action for the actor's ``u``, held constant. Its gradient is
-    the exact gradient of the squared distance to the safe set, ``2 (u - P(u))`` (the gradient
-    of a convex set's squared distance function), so the QP is solved but never
+#: where a replayed transition carries the rows of its safe set, for the projection loss:
+#: ``A`` ``[n, K, d]`` on the action, ``b`` and the least-violation weights ``[n, K]``
+#: (:meth:`~safe_marl.safety.CBFSafetyFilter.rows`, written once per transition)
+SAFE_SET_KEYS = ((GROUP, "safe_set_rows"), (GROUP, "safe_set_rhs"), (GROUP, "safe_set_weight"))
+
+
+@dataclass(frozen=True)
+class ProjectionLoss:
+    """The projection loss (beyond the paper): the actor's loss adds ``weight`` times
+    :func:`projection_distance` of its action to the safe set, on a minibatch's first
+    ``samples`` (``None``: all; uniform draws, so an unbiased estimate), the safe set being the
+    rows each transition carries (:data:`SAFE_SET_KEYS`) and the action bound ``a_max``."""
+
+    weight: float
+    a_max: float
+    samples: int | None = None
+
+    def target(self, batch: TensorDictBase, action: Tensor, compile: bool = False) -> Tensor:
+        """``P(u)``: the Euclidean projection (eq. 9) of ``action`` (the actor's on ``batch``'s
+        first samples) onto their safe sets, without gradients."""
+        A, b, weight = (batch.get(key)[: len(action)] for key in SAFE_SET_KEYS)
+        with torch.no_grad():
+            return solve_safety_qp(
+                action.detach(), A, b, a_max=self.a_max, compile=compile, relax_weight=weight
+            ).action
+
+
+def projection_distance(action: Tensor, projected: Tensor) -> Tensor:
+    """The projection loss: ``mean ||u - P(u)||^2`` over agents and samples, with ``P(u)`` the
+    safe action for the actor's ``u`` (:meth:`ProjectionLoss.target`), held constant. Its
+    gradient is the exact gradient of the squared distance to the safe set, ``2 (u - P(u))``
+    (the gradient of a convex set's squared distance function), so the QP is solved but never
     differentiated."""
     return (action - projected.detach()).pow(2).sum(-1).mean()
-
-
-def make_projection(
-    policy: TensorDictModuleBase, safety_module: TensorDictModule, samples: int | None = None
-) -> Callable[[TensorDictBase], torch.Tensor]:
-    """``batch -> P(policy(batch[:samples]))``: the safety layer's action for the current
-    deterministic actor on the first ``samples`` replayed states (``None``: all of them;
-    ``safety_module`` reads the safety state the batch carries). Minibatches are uniform draws,
-    so their first samples are too; the QP's cost grows with the samples, the actor's loss
-    needs only an unbiased estimate of its distance to the safe set."""
-    action_key = policy.out_keys[-1]
-    keys = [k for k in dict.fromkeys([*policy.in_keys, *safety_module.in_keys]) if k != action_key]
-
-    def projected(batch: TensorDictBase) -> torch.Tensor:
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            return safety_module(policy(batch.select(*keys)[:samples])).get(action_key)
-
-    return projected
 
 
 def make_multi_step(gamma: float, n_steps: int) -> Callable[[TensorDictBase], TensorDictBase]:
@@ -218,38 +223,37 @@ def _identity_and_tensor_guards(entries: list) -> list[bool]:
     return [entry.guard_type in _KEPT_GUARDS for entry in entries]
 
 
+def _skipping_guards(skip: bool) -> AbstractContextManager:
+    return torch.compiler.set_stance(skip_guard_eval_unsafe=True) if skip else nullcontext()
+
+
 def make_update(
     loss: DDPGLoss,
     optimiser: torch.optim.Optimizer,
     target_updater: SoftUpdate,
     max_grad_norm: float,
     policy: TensorDictModuleBase | None = None,
-    projection_weight: float = 0.0,
+    projection: ProjectionLoss | None = None,
     compile_options: dict | None = None,
-) -> Callable[[TensorDictBase, torch.Tensor | None], TensorDictBase]:
+) -> Callable[[TensorDictBase], TensorDictBase]:
     """One gradient step of actor and critic (one backward through both losses, clipped
-    jointly), the optimiser step and the soft target update. With ``projection_weight``, the
-    actor's loss adds that times :func:`projection_distance` of ``policy``'s action on the
-    batch's first samples to ``projected``, their safe actions (:func:`make_projection`).
-    With ``compile_options``, the losses and the step are each one ``torch.compile`` call, and
-    the backward runs between them; from the third call with a batch size, dynamo's guards are
-    skipped."""
+    jointly), the optimiser step and the soft target update. With ``projection``, the actor's
+    loss adds its term for ``policy``'s action on the batch's first samples. With
+    ``compile_options``, the losses and the step are each one ``torch.compile`` call, the
+    projection's QP compiled apart, and the backward runs between them; from the third call
+    with a batch size, dynamo's guards are skipped."""
     parameters = list(loss.parameters())
-    kept = ["loss_actor", "loss_value"] + (["loss_projection"] if projection_weight else [])
+    samples = None if projection is None else projection.samples
 
-    def objective(
-        batch: TensorDictBase, projected: torch.Tensor | None
-    ) -> tuple[torch.Tensor, TensorDictBase]:
+    def objective(batch: TensorDictBase) -> tuple[Tensor, TensorDictBase, Tensor | None]:
         losses = loss(batch)
-        total = losses["loss_actor"] + losses["loss_value"]
-        if projection_weight:
+        action = None
+        if projection is not None:
             # the actor's forward once more: DDPGLoss does not return the action it evaluated
-            sub = batch.select(*policy.in_keys)[: len(projected)]
+            sub = batch.select(*policy.in_keys)[:samples]
             action = policy(sub).get(policy.out_keys[-1])
-            distance = projection_distance(action, projected)
-            losses.set("loss_projection", distance)
-            total = total + projection_weight * distance
-        return total, losses.select(*kept)
+        total = losses["loss_actor"] + losses["loss_value"]
+        return total, losses.select("loss_actor", "loss_value"), action
 
     # the optimiser's own step: its wrappers run step hooks (this optimiser has none) and switch
     # the grad mode between graph breaks, which split a compiled step; no_grad switches it here
@@ -269,30 +273,31 @@ def make_update(
         objective = torch.compile(objective, options=compile_options)
         step = torch.compile(step, options=compile_options)
 
-    def update(batch: TensorDictBase, projected: torch.Tensor | None = None) -> TensorDictBase:
-        total, losses = objective(batch, projected)
+    def update(batch: TensorDictBase, warm: bool = False) -> TensorDictBase:
+        # warm: the two compiled calls skip their guards; the projection's QP keeps them (its
+        # repair meets new bucket counts as they come)
+        with _skipping_guards(warm):
+            total, losses, action = objective(batch)
+        if projection is not None:
+            target = projection.target(batch, action, compile=compile_options is not None)
+            distance = projection_distance(action, target)
+            losses.set("loss_projection", distance)
+            total = total + projection.weight * distance
         total.backward()
-        step()
+        with _skipping_guards(warm):
+            step()
         return losses.detach()
 
     if compile_options is None:
         return update
     calls: Counter[tuple] = Counter()
 
-    def compiled_update(
-        batch: TensorDictBase, projected: torch.Tensor | None = None
-    ) -> TensorDictBase:
+    def compiled_update(batch: TensorDictBase) -> TensorDictBase:
         # two calls compile every graph of a batch size and grad mode; from then on nothing the
         # guards check changes (the update's tensors are its own, its batches one layout), so
         # they are skipped (4-5% of an update); a graph that is still missing raises
-        signature = (
-            batch.batch_size,
-            None if projected is None else projected.shape,
-            torch.is_grad_enabled(),
-        )
-        warm = calls[signature] >= 2
-        with torch.compiler.set_stance(skip_guard_eval_unsafe=True) if warm else nullcontext():
-            losses = update(batch, projected)
+        signature = (batch.batch_size, torch.is_grad_enabled())
+        losses = update(batch, warm=calls[signature] >= 2)
         calls[signature] += 1
         return losses
 
@@ -337,7 +342,7 @@ def make_maddpg(
     env: EnvBase,
     cfg: MADDPGConfig,
     safety_module: nn.Module | None = None,
-    projection: tuple[TensorDictModule, float, int | None] | None = None,
+    projection: ProjectionLoss | None = None,
 ) -> MADDPG:
     """Assemble MADDPG for ``env`` (its ``"agents"`` group, README "Data contract").
 
@@ -345,10 +350,8 @@ def make_maddpg(
         safety_module: if given (a :func:`~safe_marl.safety.make_safety_module`), the *loss*
             differentiates through it: the critic sees, and the actor's gradient flows through,
             the safe action ``safety(policy(obs))``.
-        projection: ``(safety module, weight, samples)``: the actor's loss adds ``weight``
-            times its :func:`projection_distance` to the safe set of that safety module (which
-            must not be differentiated: it is called without gradients), on the first
-            ``samples`` of each minibatch (``None``: all of it).
+        projection: the projection loss; each replayed transition then carries its safe set
+            (:data:`SAFE_SET_KEYS`).
     """
     action_spec = env.full_action_spec_unbatched[GROUP, "action"]
     n_agents, act_dim = action_spec.shape
@@ -408,7 +411,6 @@ def make_maddpg(
     target_updater = SoftUpdate(loss, tau=cfg.tau)
     # foreach: one kernel per step for all parameters instead of one per parameter
     optimiser = torch.optim.Adam(loss.parameters(), cfg.lr, foreach=True)
-    weight = 0.0 if projection is None else projection[1]
     if cfg.compile and safety_module is not None:
         raise ValueError(
             "algorithm.compile=true cannot compile the update through the differentiable "
@@ -425,11 +427,7 @@ def make_maddpg(
         target_updater,
         cfg.max_grad_norm,
         policy,
-        weight,
+        projection,
         options if cfg.compile else None,
     )
-    projected = None
-    if projection is not None:
-        target, _, samples = projection
-        projected = make_projection(policy, target, samples)
-    return MADDPG(policy, explore, loss, target_updater, optimiser, update, projected)
+    return MADDPG(policy, explore, loss, target_updater, optimiser, update)

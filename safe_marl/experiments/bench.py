@@ -41,8 +41,14 @@ from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 
-from safe_marl.algorithms.maddpg import MADDPGConfig, Networks, make_maddpg
-from safe_marl.builders import make_env, make_projection_target
+from safe_marl.algorithms.maddpg import (
+    SAFE_SET_KEYS,
+    MADDPGConfig,
+    Networks,
+    ProjectionLoss,
+    make_maddpg,
+)
+from safe_marl.builders import make_env, make_safe_set_rows
 from safe_marl.config import Config, ShieldConfig, register_configs, to_config
 from safe_marl.envs import PatrolConfig
 from safe_marl.safety import CBFSafetyFilter
@@ -582,20 +588,23 @@ def bench_update(calls: int) -> list[dict]:
         algo = make_maddpg(env, dataclasses.replace(cfg, **variant))
         name = ", ".join(f"{k}={getattr(v, 'value', v)}" for k, v in variant.items())
         fns[f"project, {name}"] = functools.partial(algo.learn, replay, updates, cfg.batch_size)
-    # training's default update: compiled, with the projection loss's shield call (patrol_cbf's
-    # shield on the first `samples` of each minibatch; None: all of them, the default), on
-    # shielded transitions as training replays them (unshielded ones start inside obstacles,
-    # where the QP takes its slow repair path)
+    # training's default update: compiled, with the projection loss's QP on the first `samples`
+    # of each minibatch (None: all of them, the default), on shielded transitions carrying
+    # their safe sets as training replays them (unshielded ones start inside obstacles, where
+    # the QP takes its slow repair path)
     train_cfg = _config(["+experiment=patrol_cbf"])
-    target = make_projection_target(train_cfg.env, train_cfg.shield)
-    shielded = _transitions(50, "patrol_cbf")[1]
+    shielded = make_safe_set_rows(train_cfg.env, train_cfg.shield)(
+        _transitions(50, "patrol_cbf")[1]
+    )
     replay_safety = TensorDictReplayBuffer(storage=LazyTensorStorage(len(shielded)))
-    replay_safety.extend(shielded.select(*keys, *target.in_keys))
+    replay_safety.extend(shielded.select(*keys, *SAFE_SET_KEYS))
     for samples in (None, 256):
         algo = make_maddpg(
             env,
             dataclasses.replace(cfg, compile=True),
-            projection=(target, train_cfg.shield.projection_loss, samples),
+            projection=ProjectionLoss(
+                train_cfg.shield.projection_loss, train_cfg.env.a_max, samples
+            ),
         )
         name = f"compile=True, projection loss on {samples or cfg.batch_size} samples"
         fns[f"project, {name}"] = functools.partial(

@@ -167,28 +167,17 @@ class CBFSafetyFilter(nn.Module):
             )
         dtype = action.dtype
         *batch, n, d = position.shape
-        envs = math.prod(batch)
-        state = SafetyState(
+        state = _flat_state(
             position,
             velocity,
             obstacle_position,
             obstacle_radius,
             neighbour_acceleration,
-            None if noncooperative is None else noncooperative.squeeze(-1),
+            noncooperative,
             neighbour_position,
             neighbour_velocity,
-        ).map(lambda x: x.reshape(envs, *x.shape[len(batch) :]))  # the batch as [envs, ...]
-        # the oldest frame of a perceived-state history
-        state = state._replace(
-            **{
-                name: x[..., 0, :]
-                for name, x in (
-                    ("neighbour_position", state.neighbour_position),
-                    ("neighbour_velocity", state.neighbour_velocity),
-                )
-                if x is not None and x.dim() > 3
-            }
         )
+        envs = len(state.position)
         action = action.reshape(envs, n, d)
         searched, outputs = (
             (compiled(_searched_instances), compiled(_agent_outputs))
@@ -206,6 +195,73 @@ class CBFSafetyFilter(nn.Module):
             result = outputs(solution, nominal, prepared, k_lin, degenerate, out_of_domain, dtype)
         # the env batch is restored outside the graphs, which then serve every batch shape
         return tuple(x.view(*batch, *x.shape[1:]) for x in result)
+
+    def rows(
+        self,
+        position: Tensor,
+        velocity: Tensor,
+        obstacle_position: Tensor | None = None,
+        obstacle_radius: Tensor | None = None,
+        neighbour_acceleration: Tensor | None = None,
+        noncooperative: Tensor | None = None,
+        neighbour_position: Tensor | None = None,
+        neighbour_velocity: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The linear rows of the QP (eq. 9) that :meth:`forward` solves at a safety state (its
+        arguments without the action): ``A`` ``[*B, n, K, d]`` on the action, ``b`` and the
+        least-violation weights ``[*B, n, K]``. With the action bound ``a_max``,
+        :func:`~safe_marl.safety.solve_safety_qp` on them is the Euclidean projection onto the
+        filter's safe set (without :func:`turned_right`'s turn). Eager."""
+        *batch, n, d = position.shape
+        state = _flat_state(
+            position,
+            velocity,
+            obstacle_position,
+            obstacle_radius,
+            neighbour_acceleration,
+            noncooperative,
+            neighbour_position,
+            neighbour_velocity,
+        )
+        A, b, weight, _ = _action_rows(state, self, position.dtype)  # [d, K, n, envs], [K, ...]
+        return A.permute(3, 2, 1, 0).reshape(*batch, n, -1, d), *(
+            x.permute(2, 1, 0).reshape(*batch, n, -1) for x in (b, weight)
+        )
+
+
+def _flat_state(
+    position: Tensor,
+    velocity: Tensor,
+    obstacle_position: Tensor | None,
+    obstacle_radius: Tensor | None,
+    neighbour_acceleration: Tensor | None,
+    noncooperative: Tensor | None,
+    neighbour_position: Tensor | None,
+    neighbour_velocity: Tensor | None,
+) -> SafetyState:
+    """:meth:`CBFSafetyFilter.forward`'s safety state with its batch flattened to ``[envs, ...]``
+    and, of a perceived-state history, its oldest frame."""
+    batch = position.shape[:-2]
+    state = SafetyState(
+        position,
+        velocity,
+        obstacle_position,
+        obstacle_radius,
+        neighbour_acceleration,
+        None if noncooperative is None else noncooperative.squeeze(-1),
+        neighbour_position,
+        neighbour_velocity,
+    ).map(lambda x: x.reshape(math.prod(batch), *x.shape[len(batch) :]))
+    return state._replace(
+        **{
+            name: x[..., 0, :]
+            for name, x in (
+                ("neighbour_position", state.neighbour_position),
+                ("neighbour_velocity", state.neighbour_velocity),
+            )
+            if x is not None and x.dim() > 3
+        }
+    )
 
 
 def _agent_outputs(
@@ -302,15 +358,12 @@ def turned_right(u: Tensor, A: Tensor, b: Tensor, angle: float) -> Tensor:
     return torch.where(pushes, turned, u)
 
 
-def _qp_instances(
-    action: Tensor, state: SafetyState, shield: CBFSafetyFilter, dtype: torch.dtype
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The QP instances of ``envs`` flattened envs (``action`` ``[envs, n, d]``, the
-    :class:`~safe_marl.safety.constraints.SafetyState` likewise, see
-    :meth:`CBFSafetyFilter.forward`) component-first, agent-major (instance ``i * envs + e`` is
-    agent ``i`` of env ``e``): nominal actions ``[d, N]``, rows on the action ``[d, K, N]``,
-    right sides and relaxation weights ``[K, N]``, and ``out_of_domain`` ``[n, envs]``. One graph
-    under ``compile``: inputs are read once, transposed, and every row is computed in place."""
+def _action_rows(
+    state: SafetyState, shield: CBFSafetyFilter, dtype: torch.dtype
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The rows on the action of flattened envs (``[envs, ...]`` entries, see
+    :meth:`CBFSafetyFilter.forward`), component-first: ``A`` ``[d, K, n, envs]``, right sides
+    and relaxation weights ``[K, n, envs]``, and ``out_of_domain`` ``[n, envs]``."""
     state = state.map(lambda x: x.to(dtype) if x.is_floating_point() else x).components()
     A, b, weight, out_of_domain = component_rows(
         state,
@@ -321,6 +374,19 @@ def _qp_instances(
     )
     if shield.drag:
         b = b + shield.drag * dot(A, state.velocity.unsqueeze(1))
+    return shield.action_scale * A, b, weight, out_of_domain
+
+
+def _qp_instances(
+    action: Tensor, state: SafetyState, shield: CBFSafetyFilter, dtype: torch.dtype
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The QP instances of ``envs`` flattened envs (``action`` ``[envs, n, d]``, the
+    :class:`~safe_marl.safety.constraints.SafetyState` likewise, see
+    :meth:`CBFSafetyFilter.forward`) component-first, agent-major (instance ``i * envs + e`` is
+    agent ``i`` of env ``e``): nominal actions ``[d, N]``, rows on the action ``[d, K, N]``,
+    right sides and relaxation weights ``[K, N]``, and ``out_of_domain`` ``[n, envs]``. One graph
+    under ``compile``: inputs are read once, transposed, and every row is computed in place."""
+    A, b, weight, out_of_domain = _action_rows(state, shield, dtype)
     # the bound first, as the env applies it: "intervened" then means a barrier acted
     nominal = action.to(dtype)
     nominal = (
@@ -330,7 +396,7 @@ def _qp_instances(
     )
     return (
         to_components(nominal, 2).flatten(1),
-        (shield.action_scale * A).flatten(2),
+        A.flatten(2),
         b.flatten(1),
         weight.flatten(1),
         out_of_domain,
