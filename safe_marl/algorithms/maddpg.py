@@ -274,8 +274,8 @@ def make_update(
         step = torch.compile(step, options=compile_options)
 
     def update(batch: TensorDictBase, warm: bool = False) -> TensorDictBase:
-        # warm: the two compiled calls skip their guards; the projection's QP keeps them (its
-        # repair meets new bucket counts as they come)
+        # warm: the two compiled calls skip their guards; the projection's QP keeps them: its
+        # repair graph compiles when a minibatch first needs it, however late
         with _skipping_guards(warm):
             total, losses, action = objective(batch)
         if projection is not None:
