@@ -7,7 +7,13 @@ import torch
 from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-from safe_marl.algorithms.maddpg import MADDPGConfig, Networks, make_maddpg
+from safe_marl.algorithms.maddpg import (
+    SAFE_SET_KEYS,
+    MADDPGConfig,
+    Networks,
+    ProjectionLoss,
+    make_maddpg,
+)
 from safe_marl.algorithms.networks import BatchedMLP
 from safe_marl.builders import make_env
 from safe_marl.config import ShieldConfig
@@ -81,20 +87,31 @@ def test_learn_takes_one_optimiser_step_per_update_and_moves_the_targets(env_and
 @pytest.mark.slow
 def test_the_compiled_update_follows_the_eager_one(env_and_data):
     env, data = env_and_data
+    # with the projection loss, on the safe set u_x <= 0.2 of every agent
+    rows = torch.zeros(*data["agents", "action"].shape[:-1], 1, 2)
+    rows[..., 0] = 1.0
+    data = data.clone()
+    for key, value in zip(SAFE_SET_KEYS, (rows, rows[..., 0] * 0.2, rows[..., 0]), strict=True):
+        data.set(key, value)
+    projection = ProjectionLoss(weight=10.0, a_max=env.config.a_max)
     g = torch.Generator().manual_seed(0)
     # a second batch size midway: the compiled update skips its guards only for sizes it has
     # compiled for, so each size must reach its own graphs
     sizes = [64] * 10 + [48] * 5 + [64] * 5
     batches = [data[torch.randint(len(data), (size,), generator=g)] for size in sizes]
     params = {}
-    torch.manual_seed(1)  # another compiled MADDPG first: its compiled update is not this one's
+    torch.manual_seed(1)  # another compiled MADDPG first, without the loss: its graphs are not
     other = make_maddpg(env, dataclasses.replace(MADDPGConfig(), compile=True))
-    other.update(batches[0].clone())
+    for batch in batches[:3]:  # warm: it skips its guards
+        other.update(batch.clone())
     for compile in (False, True):
         torch.manual_seed(0)
-        algo = make_maddpg(env, dataclasses.replace(MADDPGConfig(), compile=compile))
+        algo = make_maddpg(
+            env, dataclasses.replace(MADDPGConfig(), compile=compile), projection=projection
+        )
         for batch in batches:
-            algo.update(batch.clone())
+            losses = algo.update(batch.clone())
+        assert float(losses["loss_projection"]) >= 0
         params[compile] = torch.cat([p.detach().flatten() for p in algo.loss.parameters()])
     torch.testing.assert_close(params[True], params[False], rtol=0, atol=1e-5)
 

@@ -8,6 +8,7 @@ TD target).
 from __future__ import annotations
 
 import inspect
+import types
 from collections import Counter
 from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
@@ -227,6 +228,15 @@ def _skipping_guards(skip: bool) -> AbstractContextManager:
     return torch.compiler.set_stance(skip_guard_eval_unsafe=True) if skip else nullcontext()
 
 
+def _own_code(fn: Callable) -> Callable:
+    """``fn`` with a copy of its code object. Dynamo keeps compiled graphs per code object, and
+    the guards it skips include the ones that tell two updates' closures apart (their
+    ``projection``): with a shared code object, a warm update could run another's graph."""
+    return types.FunctionType(
+        fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__
+    )
+
+
 def make_update(
     loss: DDPGLoss,
     optimiser: torch.optim.Optimizer,
@@ -270,8 +280,8 @@ def make_update(
     if compile_options is not None:
         # compiled apart: a backward inside one compiled function is a graph break, at which
         # dynamo traces everything before it a second time
-        objective = torch.compile(objective, options=compile_options)
-        step = torch.compile(step, options=compile_options)
+        objective = torch.compile(_own_code(objective), options=compile_options)
+        step = torch.compile(_own_code(step), options=compile_options)
 
     def update(batch: TensorDictBase, warm: bool = False) -> TensorDictBase:
         # warm: the two compiled calls skip their guards; the projection's QP keeps them: its
