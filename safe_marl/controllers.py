@@ -9,6 +9,9 @@ from torch import Tensor, nn
 
 from safe_marl.components import clip_to_norm
 
+#: ``(kp, kd)`` of the patrol task's reference controller
+REFERENCE_GAINS = (4.0, 3.0)
+
 
 def go_to_target(
     position: Tensor, velocity: Tensor, target: Tensor, kp: float, kd: float, a_max: float
@@ -64,7 +67,9 @@ def around_obstacles(
 class GoToTarget(nn.Module):
     """:func:`go_to_target` as a module (the gains are its configuration)."""
 
-    def __init__(self, a_max: float, kp: float = 4.0, kd: float = 3.0) -> None:
+    def __init__(
+        self, a_max: float, kp: float = REFERENCE_GAINS[0], kd: float = REFERENCE_GAINS[1]
+    ) -> None:
         super().__init__()
         if not (0 < a_max < float("inf") and 0 <= kp < float("inf") and 0 <= kd < float("inf")):
             raise ValueError(
@@ -77,9 +82,12 @@ class GoToTarget(nn.Module):
 
 
 def make_go_to_target_policy(
-    a_max: float, kp: float = 4.0, kd: float = 3.0, group: str = "agents"
+    a_max: float,
+    kp: float = REFERENCE_GAINS[0],
+    kd: float = REFERENCE_GAINS[1],
+    group: str = "agents",
 ) -> TensorDictModule:
     """Every agent steers to its current ``(group, "target")``: a TorchRL policy writing
-    ``(group, "action")`` (kp 4, kd 3: the patrol task's reference gains)."""
+    ``(group, "action")`` (by default with :data:`REFERENCE_GAINS`)."""
     keys: list[NestedKey] = [(group, k) for k in ("position", "velocity", "target")]
     return TensorDictModule(GoToTarget(a_max, kp, kd), in_keys=keys, out_keys=[(group, "action")])

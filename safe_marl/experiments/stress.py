@@ -25,7 +25,7 @@ from tensordict import TensorDictBase
 
 from safe_marl.builders import make_env
 from safe_marl.config import ShieldConfig
-from safe_marl.controllers import around_obstacles, go_to_target
+from safe_marl.controllers import REFERENCE_GAINS, around_obstacles, go_to_target
 from safe_marl.envs import PatrolConfig
 from safe_marl.envs.patrol_task import random_acceleration
 from safe_marl.envs.physics import agent_agent_gaps, agent_obstacle_gaps, wall_gaps
@@ -78,10 +78,15 @@ STALL_SPEED = 0.02
 
 
 def nominal_action(
-    td: TensorDictBase, policy: str, env_cfg: PatrolConfig, generator: torch.Generator
+    td: TensorDictBase,
+    policy: str,
+    env_cfg: PatrolConfig,
+    generator: torch.Generator,
+    gains: tuple[float, float] = REFERENCE_GAINS,
 ) -> torch.Tensor:
-    """The nominal action of one of :data:`POLICIES`."""
-    a_max, kp, kd = env_cfg.a_max, 4.0, 3.0  # the reference gains
+    """The nominal action of one of :data:`POLICIES` (``gains``: ``reference``'s and
+    ``detour``'s ``(kp, kd)``)."""
+    a_max, (kp, kd) = env_cfg.a_max, gains
     state = td["agents", "position"], td["agents", "velocity"], td["agents", "target"]
     if policy == "reference":
         return go_to_target(*state, kp, kd, a_max)
@@ -172,6 +177,7 @@ def task_cost(
     episodes: int,
     num_envs: int = 200,
     seed: int = 0,
+    gains: tuple[float, float] = REFERENCE_GAINS,
 ) -> dict:
     """What the shield leaves of the task: ``episodes`` episodes of the nominal ``policy``
     (one of :data:`POLICIES`) through the env, with the targets reached per episode by role
@@ -184,7 +190,7 @@ def task_cost(
     generator = torch.Generator().manual_seed(seed)
 
     def nominal(td: TensorDictBase) -> TensorDictBase:
-        return td.set(("agents", "action"), nominal_action(td, policy, env_cfg, generator))
+        return td.set(("agents", "action"), nominal_action(td, policy, env_cfg, generator, gains))
 
     checkin = torch.zeros(env_cfg.n_agents, dtype=torch.bool)
     checkin[list(env_cfg.checkin_agents)] = True
@@ -228,6 +234,7 @@ def task_cost(
     return dict(
         n_agents=env_cfg.n_agents,
         policy=policy,
+        gains=list(gains),
         shield=shield_cfg.enabled,
         episodes=done,
         agent_steps=agent_steps,
@@ -304,6 +311,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
     )
     parser.add_argument("--episodes", type=int, default=200, help="episodes per liveness row")
     parser.add_argument("--no-obstacles", action="store_true", help="liveness without obstacles")
+    parser.add_argument(
+        "--gains",
+        type=float,
+        nargs=2,
+        default=REFERENCE_GAINS,
+        metavar=("KP", "KD"),
+        help="the liveness controllers' PD gains",
+    )
     parser.add_argument("--gamma", type=float, default=BarrierConfig.gamma)
     parser.add_argument(
         "--margin",
@@ -422,6 +437,7 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
                     policy,
                     args.episodes,
                     seed=args.seed,
+                    gains=tuple(args.gains),
                 )
                 rows.append(r)
                 print(
