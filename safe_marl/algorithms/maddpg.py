@@ -229,9 +229,9 @@ def _skipping_guards(skip: bool) -> AbstractContextManager:
 
 
 def _own_code(fn: Callable) -> Callable:
-    """``fn`` with a copy of its code object. Dynamo keeps compiled graphs per code object, and
-    the guards it skips include the ones that tell two updates' closures apart (their
-    ``projection``): with a shared code object, a warm update could run another's graph."""
+    """``fn`` with a copy of its code object: dynamo keeps compiled graphs per code object, and
+    with guards skipped a compiled update with the projection loss, made after one without,
+    ran that one's graph (``tests/test_maddpg.py``)."""
     return types.FunctionType(
         fn.__code__.replace(), fn.__globals__, fn.__name__, fn.__defaults__, fn.__closure__
     )
