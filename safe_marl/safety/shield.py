@@ -26,7 +26,7 @@ from safe_marl.safety.constraints import (
     component_rows,
     sampled_data_margin,
 )
-from safe_marl.safety.qp import degenerate_instances, prepare_instances
+from safe_marl.safety.qp import screened_instances
 from safe_marl.safety.qp.solver import batch_pass, bounded, repaired, to_repair, unrolls
 
 #: diagnostics written next to the action, in the action's group, each ``[*B, n, 1]``
@@ -335,13 +335,8 @@ def _prepared_instances(
         neighbours = state.position.shape[1] - 1  # the first rows (component_rows)
         u = turned_right(nominal, A[:, :neighbours], b[:neighbours], shield.turn_radians)
     radius = u.new_full(u.shape[1:], shield.a_max)
-    return (
-        nominal,
-        prepare_instances(u, A, b, None, radius, shield.bound),
-        weight,
-        out_of_domain,
-        degenerate_instances(u, A, b, radius),
-    )
+    *prepared, degenerate = screened_instances(u, A, b, None, radius, shield.bound)
+    return nominal, tuple(prepared), weight, out_of_domain, degenerate
 
 
 def turned_right(u: Tensor, A: Tensor, b: Tensor, angle: float) -> Tensor:

@@ -274,17 +274,17 @@ def solve_components(
     """:func:`solve_safety_qp` on component-first instances, unchecked: ``u_hat`` ``[d, N]``,
     ``A`` ``[d, k, N]``, ``b``, ``row_mask``, ``relax_weight`` ``[k, N]``, ``radius`` ``[N]``
     (the bound ``a_max``). Returns the solution's fields per instance: ``[N, d]`` and ``[N]``."""
-    *prepared, degenerate = (compiled(_screened) if compile else _screened)(
+    *prepared, degenerate = (compiled(screened_instances) if compile else screened_instances)(
         u_hat, A, b, row_mask, radius, bound
     )
     return solve_prepared(prepared, A.shape[1], relax_weight, degenerate, compile, chunk_size)
 
 
-def _screened(
+def screened_instances(
     u_hat: Tensor, A: Tensor, b: Tensor, row_mask: Tensor | None, radius: Tensor, bound: str
 ) -> tuple[Tensor, ...]:
-    """:func:`prepare_instances` and then :func:`degenerate_instances` of the same instances:
-    one graph under ``compile=True`` (eager, the screen is ~20 operations)."""
+    """:func:`prepare_instances` and then :func:`degenerate_instances` of the same instances,
+    as one tuple: one graph under ``compile=True`` (eager, the screen is ~20 operations)."""
     prepared = prepare_instances(u_hat, A, b, row_mask, radius, bound)
     return (*prepared, degenerate_instances(u_hat, A, b, radius, row_mask))
 
