@@ -1,5 +1,7 @@
 """The benchmark's quick mode runs every part and writes the JSON the performance tables come from
-(its timings are not asserted: this machine is shared and noisy)."""
+(its timings are not asserted: this machine is shared and noisy). It runs with dynamo disabled:
+its compiles would take most of CI, and every compiled path it times has its own equivalence
+test (tests/test_qp.py, test_shield.py, test_maddpg.py, test_patrol_env.py, test_training.py)."""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ import json
 import math
 
 import pytest
+import torch
 
 from safe_marl.experiments import bench
 
@@ -16,7 +19,8 @@ pytestmark = pytest.mark.slow  # the bench runs every part once
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory) -> tuple[dict, dict]:
     out = tmp_path_factory.mktemp("bench") / "bench.json"
-    result = bench.main(["--quick", "--out", str(out)])
+    with torch._dynamo.config.patch(disable=True):
+        result = bench.main(["--quick", "--out", str(out), "--threads", "1"])
     return result, json.loads(out.read_text())
 
 

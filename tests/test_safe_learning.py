@@ -29,7 +29,12 @@ def test_the_penalty_charges_each_agent_its_squared_correction():
 
 
 def test_shield_off_evaluation_catches_a_policy_that_leans_on_the_shield():
-    cfg = composed("+experiment=patrol_cbf", "train.eval_episodes=4", "env.max_steps=40")
+    cfg = composed(
+        "+experiment=patrol_cbf",
+        "train.eval_episodes=4",
+        "env.max_steps=40",
+        "shield.compile=false",  # compiling is tested on its own (tests/test_shield.py)
+    )
     into_the_wall = TensorDictModule(
         lambda p: torch.ones_like(p),
         in_keys=[("agents", "position")],

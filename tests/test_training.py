@@ -26,7 +26,8 @@ EAGER = ["algorithm.compile=false", "shield.compile=false"]
 
 def run(run_dir: Path, *overrides: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "train.py", *overrides, f"hydra.run.dir={run_dir}"],
+        # one thread, as tests/conftest.py: two test workers share the two cores
+        [sys.executable, "train.py", "threads=1", *overrides, f"hydra.run.dir={run_dir}"],
         cwd=ROOT,
         capture_output=True,
         text=True,
