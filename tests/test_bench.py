@@ -98,8 +98,15 @@ def test_training_rows(quick) -> None:
 
 def test_update_rows(quick) -> None:
     rows = {r["update"]: r for r in quick[1]["update"]}
-    assert rows["plain PyTorch"]["vs_plain"] == 1
     assert {"project, networks=batched", "project, compile=True"} <= set(rows)
+    # each update is compared with the plain one doing the same work
+    for samples in (1024, 256):
+        work = f"projection loss on {samples} samples"
+        assert rows[f"project, compile=True, {work}"]["yardstick"] == f"plain PyTorch, {work}"
+    assert rows["project, compile=True"]["yardstick"] == "plain PyTorch"
+    for r in rows.values():
+        plain = rows[r["yardstick"]]
+        assert math.isclose(r["vs_plain"], plain["ms"] / r["ms"]) and plain["vs_plain"] == 1
     for r in rows.values():
         assert _positive(r["updates_per_s"])
         assert math.isclose(r["ms"] * r["updates_per_s"], 1e3, rel_tol=1e-9)

@@ -549,7 +549,9 @@ def _transitions(
 def bench_update(calls: int) -> list[dict]:
     """Gradient updates per second: the project's ``MADDPG.update`` (``DDPGLoss`` on the
     replay buffer's samples) next to :class:`PlainMADDPG`, the same update in plain PyTorch,
-    called in turn; batch 1,024, 2 agents, 2 x 64 tanh units."""
+    called in turn; batch 1,024, 2 agents, 2 x 64 tanh units. Each row's ``vs_plain`` is
+    against its ``yardstick``: the plain update doing the same work (with the projection
+    loss's QP on as many samples, or without it)."""
     from safe_marl.experiments.plain_maddpg import PlainMADDPG
 
     env, batch = _transitions(50)
@@ -559,35 +561,42 @@ def bench_update(calls: int) -> list[dict]:
         ("agents", "action"),
         *(("next", "agents", k) for k in ("observation", "reward", "done", "terminated")),
     ]
-    replay = TensorDictReplayBuffer(storage=LazyTensorStorage(len(batch)))
-    replay.extend(batch.select(*keys))
     n_agents, act_dim = env.full_action_spec_unbatched["agents", "action"].shape
-    plain = PlainMADDPG(
-        n_agents,
-        env.full_observation_spec_unbatched["agents", "observation"].shape[-1],
-        act_dim,
-        env.config.a_max,
-        cfg,
-        {
-            "obs": batch["agents", "observation"],
-            "action": batch["agents", "action"],
-            "next_obs": batch["next", "agents", "observation"],
-            "reward": batch["next", "agents", "reward"],
-            "terminated": batch["next", "agents", "terminated"],
-        },
-    )
     updates = 50  # each call: 50 gradient steps on minibatches drawn in one replay call
 
-    def plain_steps() -> None:
-        for _ in range(updates):
-            plain.update()
+    def plain_steps(transitions: TensorDictBase, projection: ProjectionLoss | None = None):
+        data = {
+            "obs": transitions["agents", "observation"],
+            "action": transitions["agents", "action"],
+            "next_obs": transitions["next", "agents", "observation"],
+            "reward": transitions["next", "agents", "reward"],
+            "terminated": transitions["next", "agents", "terminated"],
+        }
+        if projection is not None:
+            data.update(zip(("A", "b", "weight"), map(transitions.get, SAFE_SET_KEYS), strict=True))
+        obs_dim = env.full_observation_spec_unbatched["agents", "observation"].shape[-1]
+        plain = PlainMADDPG(n_agents, obs_dim, act_dim, env.config.a_max, cfg, data, projection)
 
-    fns: dict[str, Callable[[], object]] = {"plain PyTorch": plain_steps}
+        def steps() -> None:
+            for _ in range(updates):
+                plain.update()
+
+        return steps
+
+    def replay_of(transitions: TensorDictBase, *extra: tuple) -> TensorDictReplayBuffer:
+        replay = TensorDictReplayBuffer(storage=LazyTensorStorage(len(transitions)))
+        replay.extend(transitions.select(*keys, *extra))
+        return replay
+
+    replay = replay_of(batch)
+    fns: dict[str, Callable[[], object]] = {"plain PyTorch": plain_steps(batch)}
+    yardsticks = {"plain PyTorch": "plain PyTorch"}
     variants = [dict(networks=n) for n in Networks] + [dict(compile=True)]
     for variant in variants:
         algo = make_maddpg(env, dataclasses.replace(cfg, **variant))
-        name = ", ".join(f"{k}={getattr(v, 'value', v)}" for k, v in variant.items())
-        fns[f"project, {name}"] = functools.partial(algo.learn, replay, updates, cfg.batch_size)
+        name = "project, " + ", ".join(f"{k}={getattr(v, 'value', v)}" for k, v in variant.items())
+        fns[name] = functools.partial(algo.learn, replay, updates, cfg.batch_size)
+        yardsticks[name] = "plain PyTorch"
     # training's default update: compiled, with the projection loss's QP on the first `samples`
     # of each minibatch (None: all of them, the default), on shielded transitions carrying
     # their safe sets as training replays them (unshielded ones start inside obstacles, where
@@ -596,24 +605,27 @@ def bench_update(calls: int) -> list[dict]:
     shielded = make_safe_set_rows(train_cfg.env, train_cfg.shield)(
         _transitions(50, "patrol_cbf")[1]
     )
-    replay_safety = TensorDictReplayBuffer(storage=LazyTensorStorage(len(shielded)))
-    replay_safety.extend(shielded.select(*keys, *SAFE_SET_KEYS))
+    replay_safety = replay_of(shielded, *SAFE_SET_KEYS)
     for samples in (None, 256):
-        algo = make_maddpg(
-            env,
-            dataclasses.replace(cfg, compile=True),
-            projection=ProjectionLoss(
-                train_cfg.shield.projection_loss, train_cfg.env.a_max, samples
-            ),
-        )
-        name = f"compile=True, projection loss on {samples or cfg.batch_size} samples"
-        fns[f"project, {name}"] = functools.partial(
+        projection = ProjectionLoss(train_cfg.shield.projection_loss, train_cfg.env.a_max, samples)
+        work = f"projection loss on {samples or cfg.batch_size} samples"
+        algo = make_maddpg(env, dataclasses.replace(cfg, compile=True), projection=projection)
+        fns[f"plain PyTorch, {work}"] = plain_steps(shielded, projection)
+        fns[f"project, compile=True, {work}"] = functools.partial(
             algo.learn, replay_safety, updates, cfg.batch_size
         )
+        yardsticks[f"plain PyTorch, {work}"] = yardsticks[f"project, compile=True, {work}"] = (
+            f"plain PyTorch, {work}"
+        )
     medians = {k: s / updates for k, s in alternating_medians(fns, calls).items()}
-    plain_s = medians["plain PyTorch"]
     return [
-        dict(update=name, updates_per_s=1 / s, ms=1e3 * s, vs_plain=plain_s / s)
+        dict(
+            update=name,
+            updates_per_s=1 / s,
+            ms=1e3 * s,
+            vs_plain=medians[yardsticks[name]] / s,
+            yardstick=yardsticks[name],
+        )
         for name, s in medians.items()
     ]
 

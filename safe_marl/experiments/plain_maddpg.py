@@ -1,7 +1,8 @@
 """The yardstick of the update benchmark: the MADDPG update of ``safe_marl.algorithms.maddpg``
 written in plain PyTorch, on the same networks (per-agent MLPs as batched matrix
 products, a centralised critic per agent, target actor and critic), the same TD(0) target,
-losses, joint gradient clip, Adam and soft target update, sampling from plain tensors."""
+losses, joint gradient clip, Adam and soft target update, sampling from plain tensors; with a
+:class:`~safe_marl.algorithms.maddpg.ProjectionLoss`, its term on the same solver."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from safe_marl.algorithms.maddpg import MADDPGConfig
+from safe_marl.algorithms.maddpg import MADDPGConfig, ProjectionLoss, projection_distance
+from safe_marl.safety import solve_safety_qp
 
 
 def _layers(n_agents: int, sizes: list[int]) -> list[Tensor]:
@@ -32,7 +34,8 @@ def _mlp(layers: list[Tensor], x: Tensor, activation: Callable[[Tensor], Tensor]
 
 
 class PlainMADDPG:
-    """MADDPG on ``[B, n_agents, ...]`` transitions kept as plain tensors."""
+    """MADDPG on ``[B, n_agents, ...]`` transitions kept as plain tensors; with ``projection``,
+    they carry their safe sets' rows (``"A"``, ``"b"``, ``"weight"``)."""
 
     def __init__(
         self,
@@ -42,6 +45,7 @@ class PlainMADDPG:
         a_max: float,
         cfg: MADDPGConfig,
         transitions: dict[str, Tensor],
+        projection: ProjectionLoss | None = None,
     ) -> None:
         hidden = [cfg.hidden] * cfg.depth
         self.n, self.a_max, self.cfg = n_agents, a_max, cfg
@@ -52,7 +56,7 @@ class PlainMADDPG:
         self.target_critic = [p.detach().clone() for p in self.critic]
         self.parameters = self.actor + self.critic
         self.optimiser = torch.optim.Adam(self.parameters, cfg.lr)
-        self.data = transitions
+        self.data, self.projection = transitions, projection
 
     def _policy(self, layers: list[Tensor], obs: Tensor) -> Tensor:
         return self.a_max * torch.tanh(
@@ -74,7 +78,20 @@ class PlainMADDPG:
             target = d["reward"][i] + cfg.gamma * (~d["terminated"][i]) * next_q
         loss_value = (self._q(self.critic, obs, action) - target).pow(2).mean()
         critic = [p.detach() for p in self.critic]
-        loss_actor = -self._q(critic, obs, self._policy(self.actor, obs)).mean()
+        action = self._policy(self.actor, obs)
+        loss_actor = -self._q(critic, obs, action).mean()
+        if self.projection is not None:  # the project's term: the QP compiled, as training has it
+            first, u = i[: self.projection.samples], action[: self.projection.samples]
+            with torch.no_grad():
+                target = solve_safety_qp(
+                    u.detach(),
+                    d["A"][first],
+                    d["b"][first],
+                    a_max=self.a_max,
+                    compile=True,
+                    relax_weight=d["weight"][first],
+                ).action
+            loss_actor = loss_actor + self.projection.weight * projection_distance(u, target)
         (loss_actor + loss_value).backward()
         torch.nn.utils.clip_grad_norm_(self.parameters, cfg.max_grad_norm)
         self.optimiser.step()
