@@ -165,6 +165,13 @@ class ProjectionLoss:
         """``P(u)``: the Euclidean projection (eq. 9) of ``action`` (the actor's on ``batch``'s
         first samples) onto their safe sets, without gradients."""
         A, b, weight = (batch.get(key)[: len(action)] for key in SAFE_SET_KEYS)
+        return self.project(action, A, b, weight, compile)
+
+    def project(
+        self, action: Tensor, A: Tensor, b: Tensor, weight: Tensor, compile: bool = False
+    ) -> Tensor:
+        """``P(u)`` of ``action`` onto the safe sets of rows ``A``, ``b`` (least-violation
+        weights ``weight``, :data:`SAFE_SET_KEYS`' entries as plain tensors), without gradients."""
         with torch.no_grad():
             return solve_safety_qp(
                 action.detach(), A, b, a_max=self.a_max, compile=compile, relax_weight=weight

@@ -12,7 +12,6 @@ import torch
 from torch import Tensor
 
 from safe_marl.algorithms.maddpg import MADDPGConfig, ProjectionLoss, projection_distance
-from safe_marl.safety import solve_safety_qp
 
 
 def _layers(n_agents: int, sizes: list[int]) -> list[Tensor]:
@@ -78,20 +77,14 @@ class PlainMADDPG:
             target = d["reward"][i] + cfg.gamma * (~d["terminated"][i]) * next_q
         loss_value = (self._q(self.critic, obs, action) - target).pow(2).mean()
         critic = [p.detach() for p in self.critic]
-        action = self._policy(self.actor, obs)
-        loss_actor = -self._q(critic, obs, action).mean()
+        policy_action = self._policy(self.actor, obs)
+        loss_actor = -self._q(critic, obs, policy_action).mean()
         if self.projection is not None:  # the project's term: the QP compiled, as training has it
-            first, u = i[: self.projection.samples], action[: self.projection.samples]
-            with torch.no_grad():
-                target = solve_safety_qp(
-                    u.detach(),
-                    d["A"][first],
-                    d["b"][first],
-                    a_max=self.a_max,
-                    compile=True,
-                    relax_weight=d["weight"][first],
-                ).action
-            loss_actor = loss_actor + self.projection.weight * projection_distance(u, target)
+            first, u = i[: self.projection.samples], policy_action[: self.projection.samples]
+            projected = self.projection.project(
+                u, d["A"][first], d["b"][first], d["weight"][first], compile=True
+            )
+            loss_actor = loss_actor + self.projection.weight * projection_distance(u, projected)
         (loss_actor + loss_value).backward()
         torch.nn.utils.clip_grad_norm_(self.parameters, cfg.max_grad_norm)
         self.optimiser.step()
