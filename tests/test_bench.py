@@ -119,6 +119,7 @@ def test_collection_rows(quick) -> None:
         assert _positive(r["unshielded_frames_per_s"]) and _positive(r["shielded_frames_per_s"])
         ratio = r["shielded_frames_per_s"] / r["unshielded_frames_per_s"]
         assert math.isclose(r["shielded_vs_unshielded"], ratio, rel_tol=1e-9)
+        assert _positive(r["transform_only_vs_unshielded"])
 
 
 def test_a_childs_peak_memory_is_its_own_not_its_parents() -> None:

@@ -55,6 +55,7 @@ from safe_marl.safety import CBFSafetyFilter
 from safe_marl.safety.constraints import BarrierConfig
 from safe_marl.safety.qp import solve_safety_qp
 from safe_marl.safety.reference import solve_reference
+from safe_marl.safety.shield import DIAGNOSTICS
 
 CONF_DIR = Path(__file__).resolve().parents[2] / "conf"
 
@@ -630,25 +631,44 @@ def bench_update(calls: int) -> list[dict]:
     ]
 
 
+#: the collectors the collection part times, by name: their config overrides
+COLLECTED = {
+    "unshielded": ["+experiment=patrol_maddpg"],
+    "shielded": ["+experiment=patrol_cbf"],  # compiled, as training runs it
+    "eager_shield": ["+experiment=patrol_cbf", "shield.compile=false"],
+    "centre_shield": ["+experiment=patrol_cbf", "shield=cbf_centre"],
+    # the shielded env with _NominalFilter: what the shield costs a step besides its QP
+    "transform_only": ["+experiment=patrol_cbf"],
+}
+
+
+class _NominalFilter(torch.nn.Module):
+    """A :class:`~safe_marl.safety.CBFSafetyFilter` stand-in that lets every nominal action
+    through and reports no diagnostics: the shield's ``Transform`` without its QP (its
+    ``TensorDict`` work and recorded entries)."""
+
+    def forward(self, action: torch.Tensor, **state: torch.Tensor | None) -> tuple:
+        flags = (*action.shape[:-1], 1)
+        return (action, *(action.new_zeros(flags, dtype=t) for t in DIAGNOSTICS.values()))
+
+
 def bench_collection(sizes: list[int], batches: int) -> list[dict]:
     """Training frames per second of TorchRL's ``Collector`` with the exploring MADDPG policy,
-    ``+experiment=patrol_cbf``'s shield (compiled, as training runs it, and eager) and the
-    centre-plane shield ``shield=cbf_centre`` (compiled) against none, collected in turn;
-    ``sizes`` are env counts (50: the training batch), each batch one episode of every env."""
+    each of :data:`COLLECTED` in turn: ``+experiment=patrol_cbf``'s shield (compiled, as
+    training runs it, and eager), the centre-plane shield ``shield=cbf_centre`` and the shield's
+    ``Transform`` without its QP, against none; ``sizes`` are env counts (50: the training
+    batch), each batch one episode of every env."""
     from torchrl.collectors import Collector
 
     rows = []
     for num_envs in sizes:
         collectors = {}
-        for experiment in (
-            "patrol_maddpg",
-            "patrol_cbf",
-            "patrol_cbf shield.compile=false",
-            "patrol_cbf shield=cbf_centre",
-        ):
-            cfg = _config([f"+experiment={experiment.split()[0]}", *experiment.split()[1:]])
+        for name, overrides in COLLECTED.items():
+            cfg = _config(overrides)
             env = make_env(cfg.env, cfg.shield, num_envs, 0)
-            frames = num_envs * cfg.env.max_steps
+            if name == "transform_only":
+                env.transform.safety_filter = _NominalFilter()
+            frames = num_envs * cfg.env.max_steps  # one episode of every env
             collector = Collector(
                 env,
                 make_maddpg(env, cfg.algorithm).explore,
@@ -656,23 +676,21 @@ def bench_collection(sizes: list[int], batches: int) -> list[dict]:
                 total_frames=-1,
                 auto_register_policy_transforms=False,
             )
-            collectors[experiment] = (iter(collector), collector, frames)
-        medians = alternating_medians(
-            {name: functools.partial(next, it) for name, (it, _, _) in collectors.items()}, batches
+            collectors[name] = collector
+        seconds = alternating_medians(
+            {name: functools.partial(next, iter(c)) for name, c in collectors.items()}, batches
         )
-        for _, collector, _ in collectors.values():
+        for collector in collectors.values():
             collector.shutdown()
-        frames = collectors["patrol_cbf"][2]
         rows.append(
             dict(
                 envs=num_envs,
-                unshielded_frames_per_s=frames / medians["patrol_maddpg"],
-                shielded_frames_per_s=frames / medians["patrol_cbf"],
-                shielded_vs_unshielded=medians["patrol_maddpg"] / medians["patrol_cbf"],
-                eager_shield_vs_unshielded=medians["patrol_maddpg"]
-                / medians["patrol_cbf shield.compile=false"],
-                centre_shield_vs_unshielded=medians["patrol_maddpg"]
-                / medians["patrol_cbf shield=cbf_centre"],
+                unshielded_frames_per_s=frames / seconds["unshielded"],
+                shielded_frames_per_s=frames / seconds["shielded"],
+                **{
+                    f"{name}_vs_unshielded": seconds["unshielded"] / seconds[name]
+                    for name in list(COLLECTED)[1:]
+                },
             )
         )
     return rows
