@@ -563,6 +563,7 @@ def bench_update(calls: int) -> list[dict]:
         *(("next", "agents", k) for k in ("observation", "reward", "done", "terminated")),
     ]
     n_agents, act_dim = env.full_action_spec_unbatched["agents", "action"].shape
+    obs_dim = env.full_observation_spec_unbatched["agents", "observation"].shape[-1]
     updates = 50  # each call: 50 gradient steps on minibatches drawn in one replay call
 
     def plain_steps(transitions: TensorDictBase, projection: ProjectionLoss | None = None):
@@ -575,7 +576,6 @@ def bench_update(calls: int) -> list[dict]:
         }
         if projection is not None:
             data.update(zip(("A", "b", "weight"), map(transitions.get, SAFE_SET_KEYS), strict=True))
-        obs_dim = env.full_observation_spec_unbatched["agents", "observation"].shape[-1]
         plain = PlainMADDPG(n_agents, obs_dim, act_dim, env.config.a_max, cfg, data, projection)
 
         def steps() -> None:
