@@ -204,6 +204,8 @@ def test_stalled_counts_an_agent_the_shield_holds_away_from_its_target():
     shielded = task_cost(cfg, ShieldConfig(), "reference", 8, num_envs=8)
     assert free["checkins_per_episode"] >= 1 and free["stalled_rate"] == 0
     assert shielded["checkins_per_episode"] == 0 and shielded["stalled_rate"] > 0.5
+    assert free["checkin_shares"] == [1.0] and 0 < free["checkin_steps"][0] <= cfg.max_steps
+    assert shielded["checkin_shares"] == [0.0] and shielded["checkin_steps"] == [None]
 
 
 def test_reference_controller_does_the_task_and_the_shield_cost_is_measured():
@@ -212,8 +214,13 @@ def test_reference_controller_does_the_task_and_the_shield_cost_is_measured():
     assert free["intervention_rate"] == 0
     # an episode with all five check-ins has 5 of them: the share is at most check-ins / 5
     assert 0 <= 5 * free["all_points_rate"] <= free["checkins_per_episode"]
+    # the round's points are reached in order, by fewer episodes and later each
+    shares, steps = free["checkin_shares"], free["checkin_steps"]
+    assert shares == sorted(shares, reverse=True) and shares[0] == 1.0
+    assert steps[:4] == sorted(steps[:4]) and steps[0] > 0
     shielded = task_cost(PatrolConfig(), ShieldConfig(), "reference", 40, num_envs=40)
     assert shielded["violating_agent_steps"] == 0
+    assert shielded["checkin_steps"][0] > free["checkin_steps"][0]  # the shield's corner braking
     assert 0 < shielded["intervention_rate"] <= 1 and shielded["mean_correction"] > 0
 
 

@@ -182,10 +182,12 @@ def task_cost(
     """What the shield leaves of the task: ``episodes`` episodes of the nominal ``policy``
     (one of :data:`POLICIES`) through the env, with the targets reached per episode by role
     (check-ins of Patrolman II, waypoints of Patrolman I), the share of Patrolman II's episodes
-    that reach every check-in point, the shield's intervention rate, mean correction, stalled
-    agent-steps (slower than :data:`STALL_SPEED`, farther than ``d_c`` from the target, the
-    action changed by the shield: agents held still by the shield, e.g. in a deadlock),
-    infeasible and out-of-domain agent-steps, the minimal gap and the violating agent-steps."""
+    that reach every check-in point, per point of the round the share of its episodes that check
+    in there and the mean step at which they do (``None``: none did), the shield's intervention
+    rate, mean correction, stalled agent-steps (slower than :data:`STALL_SPEED`, farther than
+    ``d_c`` from the target, the action changed by the shield: agents held still by the shield,
+    e.g. in a deadlock), infeasible and out-of-domain agent-steps, the minimal gap and the
+    violating agent-steps."""
     env = make_env(env_cfg, shield_cfg, num_envs, seed)
     generator = torch.Generator().manual_seed(seed)
 
@@ -197,7 +199,6 @@ def task_cost(
     totals = dict.fromkeys(
         (
             "checkins",
-            "all_points",
             "waypoints",
             "intervened",
             "correction",
@@ -208,13 +209,22 @@ def task_cost(
         ),
         0.0,
     )
+    points = len(env_cfg.checkin_points)
+    arrivals, arrival_steps = torch.zeros(points), torch.zeros(points)
     agent_steps, min_gap, done = 0, float("inf"), 0
     while done < episodes:
         td = env.rollout(env_cfg.max_steps, nominal, break_when_any_done=False)
         nxt = td["next", "agents"]
         reached = nxt["targets_reached"][:, -1, :, 0].float()
+        # [points, envs, steps, check-in agents]: the k-th check-in done by that step
+        done_by = nxt["targets_reached"][..., checkin, 0] >= torch.arange(1, points + 1).view(
+            -1, 1, 1, 1
+        )
+        arrived = done_by[:, :, -1]
+        arrivals += arrived.flatten(1).sum(1)
+        first_step = done_by.float().argmax(2) + 1  # steps count from 1
+        arrival_steps += (first_step * arrived).flatten(1).sum(1)
         totals["checkins"] += float(reached[:, checkin].sum())
-        totals["all_points"] += float((reached[:, checkin] >= len(env_cfg.checkin_points)).sum())
         totals["waypoints"] += float(reached[:, ~checkin].sum())
         hit = nxt["violation_agent"] | nxt["violation_obstacle"] | nxt["violation_wall"]
         totals["violating"] += int(hit.sum())
@@ -239,7 +249,11 @@ def task_cost(
         episodes=done,
         agent_steps=agent_steps,
         checkins_per_episode=totals["checkins"] / per_role["checkins"],
-        all_points_rate=totals["all_points"] / per_role["checkins"],
+        all_points_rate=float(arrivals[-1]) / per_role["checkins"],
+        checkin_shares=(arrivals / per_role["checkins"]).tolist(),
+        checkin_steps=[
+            float(t / a) if a > 0 else None for t, a in zip(arrival_steps, arrivals, strict=True)
+        ],
         waypoints_per_episode=totals["waypoints"] / per_role["waypoints"],
         intervention_rate=totals["intervened"] / agent_steps,
         mean_correction=totals["correction"] / agent_steps,
@@ -424,7 +438,8 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
     print(
         f"barrier: {barrier}\n{'agents':>6} {'policy':>9} {'shield':>6} {'check-ins':>9} "
         f"{'all five':>8} {'waypoints':>9} {'interv.':>7} {'corr.':>6} {'stalled':>7} "
-        f"{'infeas.':>7} {'o.o.d.':>6} {'min gap':>8} {'violating':>9}"
+        f"{'infeas.':>7} {'o.o.d.':>6} {'min gap':>8} {'violating':>9}  mean step of each "
+        "check-in point (share of episodes)"
     )
     for n in args.agents:
         for policy in policies:
@@ -446,7 +461,11 @@ def _print_liveness(args: argparse.Namespace, barrier: BarrierConfig) -> list[di
                     f"{r['intervention_rate']:>7.3f} {r['mean_correction']:>6.3f} "
                     f"{r['stalled_rate']:>7.3f} {r['infeasible_steps']:>7} "
                     f"{r['out_of_domain_steps']:>6} {r['min_gap']:>8.4f} "
-                    f"{r['violating_agent_steps']:>9}",
+                    f"{r['violating_agent_steps']:>9}  "
+                    + " ".join(
+                        f"{'-' if step is None else f'{step:.0f}'} ({share:.0%})"
+                        for step, share in zip(r["checkin_steps"], r["checkin_shares"], strict=True)
+                    ),
                     flush=True,
                 )
     if args.json:
