@@ -75,6 +75,7 @@ def test_the_yaml_groups_hold_no_second_copy_of_the_defaults():
         ("env.d_s=-0.1", "d_s"),
         ("shield.learn_from=foo", "learn_from"),
         ("shield.barrier.gamma=inf", "gamma"),
+        ("shield.barrier.blind_to=[agent]", "blind_to"),
         ("shield.projection_loss=-1", "projection_loss"),
         ("shield.projection_margin=nan", "projection_margin"),
         ("shield.projection_samples=0", "projection_samples"),

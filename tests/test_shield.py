@@ -192,6 +192,33 @@ def test_sensing_radius_masks_rows_and_k_nearest_keeps_k():
     torch.testing.assert_close(b[..., 0], b_all[..., 0])
 
 
+def test_blind_to_leaves_out_a_group_and_its_k_nearest_slots():
+    p = torch.tensor([[[0.0, 0.0], [0.3, 0.0]]])
+    v = torch.zeros_like(p)
+    obstacles = torch.tensor([[[0.0, 0.3]]]), torch.tensor([[0.1]])
+    rows = {
+        blind: collision_rows(p, v, 0.05, 1.0, BarrierConfig(blind_to=list(blind)), *obstacles, 1.0)
+        for blind in ((), ("agents",), ("obstacles", "walls"))
+    }
+    A, b, _, _ = rows[()]
+    A_agents, b_agents, _, _ = rows[("agents",)]
+    # rows: the other agent, the obstacle, 4 walls, the wedge row
+    assert A_agents[..., 0, :].eq(0).all() and b_agents[..., 0].eq(1).all()
+    torch.testing.assert_close(A_agents[..., 1:6, :], A[..., 1:6, :])
+    A_blind, b_blind, _, _ = rows[("obstacles", "walls")]
+    assert A_blind[..., 1:6, :].eq(0).all() and b_blind[..., 1:6].eq(1).all()
+    torch.testing.assert_close(A_blind[..., 0, :], A[..., 0, :])
+    # with k_nearest = 1, a row left out takes no slot: agent 0's nearest is then agent 1
+    cfg = BarrierConfig(blind_to=["obstacles"], k_nearest=1, wedge_rows=False)
+    A_k, _, _, _ = collision_rows(p, v, 0.05, 1.0, cfg, *obstacles)
+    torch.testing.assert_close(A_k[0, 0, 0], A[0, 0, 0])
+
+
+def test_blind_to_names_a_bad_group():
+    with pytest.raises(ValueError, match="blind_to must be one of"):
+        BarrierConfig(blind_to=["agent"])
+
+
 # ---------------------------------------------------------------- the transform
 def test_specs_and_recorded_entries():
     env = shielded(num_envs=4)

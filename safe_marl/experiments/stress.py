@@ -30,7 +30,7 @@ from safe_marl.envs import PatrolConfig
 from safe_marl.envs.patrol_task import random_acceleration
 from safe_marl.envs.physics import agent_agent_gaps, agent_obstacle_gaps, wall_gaps
 from safe_marl.safety import BarrierConfig
-from safe_marl.safety.constraints import sampled_data_margin
+from safe_marl.safety.constraints import RowGroup, sampled_data_margin
 
 
 def nearest_entity_policy(td: TensorDictBase, a_max: float) -> torch.Tensor:
@@ -356,6 +356,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
         "--right-hand-turn", type=float, default=ShieldConfig.right_hand_turn, help="degrees"
     )
     parser.add_argument("--k-nearest", type=int, default=None)
+    parser.add_argument(
+        "--blind-to",
+        nargs="*",
+        default=[],
+        choices=[group.value for group in RowGroup],
+        help="BarrierConfig.blind_to: leave out these groups' rows (not safe; what they cost)",
+    )
     parser.add_argument("--num-envs", type=int, default=512)
     parser.add_argument("--json", help="write the rows to this file")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
@@ -380,6 +387,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             wedge_rows=args.wedge_rows,
             obstacle_plane=args.obstacle_plane,
             k_nearest=args.k_nearest,
+            blind_to=args.blind_to,
             dt=env.dt,
         )
 

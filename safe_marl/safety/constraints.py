@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import NamedTuple
 
@@ -47,6 +47,14 @@ class ObstaclePlane(StrEnum):
 
     best = "best"
     centre = "centre"
+
+
+class RowGroup(StrEnum):
+    """The entities an agent builds rows against (:attr:`BarrierConfig.blind_to`)."""
+
+    agents = "agents"
+    obstacles = "obstacles"
+    walls = "walls"
 
 
 class Cooperation(StrEnum):
@@ -108,6 +116,10 @@ class BarrierConfig:
             relaxes the rows against obstacles, walls and non-cooperative agents by this
             fraction of the slack it gives the cooperative neighbours' rows (whose other half
             the neighbour enforces); 1 relaxes all rows alike.
+        blind_to: entity groups (``"agents"``, ``"obstacles"``, ``"walls"``) whose rows are
+            not built (``0 a <= 1``): **not safe** against them. A measurement of what each
+            group's rows cost the task (``python -m safe_marl.experiments.stress --liveness
+            --blind-to ...``, ``docs/safety.md``), never a default.
     """
 
     d_s: float = 0.075
@@ -126,6 +138,7 @@ class BarrierConfig:
     neighbour_margin: float = 0.0
     fallback_weight: float = 0.1
     wedge_rows: bool | None = None
+    blind_to: list[RowGroup] = field(default_factory=list)
 
     @property
     def with_wedge_rows(self) -> bool:
@@ -143,6 +156,7 @@ class BarrierConfig:
         self.barrier = choice(Barrier, self.barrier, "barrier")
         self.cooperation = choice(Cooperation, self.cooperation, "cooperation")
         self.obstacle_plane = choice(ObstaclePlane, self.obstacle_plane, "obstacle_plane")
+        self.blind_to = [choice(RowGroup, group, "blind_to") for group in self.blind_to]
         if self.barrier == "discrete" and self.gamma > 1:
             raise ValueError(
                 f"gamma is the decay in (0, 1] for barrier='discrete', got {self.gamma}"
@@ -327,13 +341,20 @@ def component_rows(
     full = torch.tensor(a_max, dtype=position.dtype, device=position.device)
     braking = cfg.braking_fraction * full
 
-    def seen(gap: Tensor) -> Tensor | None:
-        """Rows within the sensing radius, of agents that run the shield (``None``: all; a
-        flag that is always true would still be computed and stored when compiled)."""
+    def seen(gap: Tensor, group: RowGroup) -> Tensor | None:
+        """Rows within the sensing radius, of agents that run the shield, of a group the agents
+        are not blind to (``None``: all; a flag that is always true would still be computed and
+        stored when compiled)."""
+        if group in cfg.blind_to:
+            return torch.zeros_like(gap, dtype=torch.bool)
         near = None if math.isinf(cfg.sensing_radius) else gap <= cfg.sensing_radius
         if noncooperative is None:  # else those agents see nothing: their rows are all 0 a <= 1
             return near
         return ~noncooperative if near is None else near & ~noncooperative
+
+    def unseen_far(gap: Tensor, visible: Tensor | None) -> Tensor:
+        """``gap`` for ``k_nearest``, infinite where the row is not seen: it takes no slot."""
+        return gap if visible is None else gap.masked_fill(~visible, math.inf)
 
     rows, rhs, weights, gaps, out = [], [], [], [], position.new_zeros(n, *batch)
     planes = []  # how far along each row the agent may go (inf: not seen), for wedge_rows
@@ -388,10 +409,11 @@ def component_rows(
             ahead = torch.where(other_nc, ahead_nc, ahead)
             weight = torch.where(other_nc, cfg.fallback_weight, weight)
         gap = norm(dp) - 2 * agent_radius
-        visible = seen(gap)
+        visible = seen(gap, RowGroup.agents)
         keep_plane(ahead, visible)
         row, b, group_out = _as_qp_rows(row, b, ok, visible, full)
-        rows.append(row), rhs.append(b), weights.append(weight), gaps.append(gap)
+        rows.append(row), rhs.append(b), weights.append(weight)
+        gaps.append(unseen_far(gap, visible))
         out = torch.maximum(out, group_out)
 
     if state.obstacle_position is not None and state.obstacle_position.shape[1] > 0:
@@ -410,10 +432,10 @@ def component_rows(
             cfg.obstacle_plane == "best",
         )
         gap = norm(dp) - agent_radius - radius
-        visible = seen(gap)
+        visible = seen(gap, RowGroup.obstacles)
         keep_plane(ahead, visible)
         row, b, group_out = _as_qp_rows(row, b, ok, visible, full)
-        rows.append(row), rhs.append(b), gaps.append(gap)
+        rows.append(row), rhs.append(b), gaps.append(unseen_far(gap, visible))
         weights.append(torch.full_like(b, cfg.fallback_weight))
         out = torch.maximum(out, group_out)
 
@@ -445,7 +467,7 @@ def component_rows(
             cfg.dt,
             cfg.decay_distance,
         )
-        visible = seen(gap)
+        visible = seen(gap, RowGroup.walls)
         keep_plane(ahead, visible)
         row, b, group_out = _as_qp_rows(row, b, ok, visible, full)
         rows.append(row), rhs.append(b), weights.append(torch.full_like(b, cfg.fallback_weight))
