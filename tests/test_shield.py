@@ -196,10 +196,13 @@ def test_blind_to_leaves_out_a_group_and_its_k_nearest_slots():
     p = torch.tensor([[[0.0, 0.0], [0.3, 0.0]]])
     v = torch.zeros_like(p)
     obstacles = torch.tensor([[[0.0, 0.3]]]), torch.tensor([[0.1]])
-    rows = {
-        blind: collision_rows(p, v, 0.05, 1.0, BarrierConfig(blind_to=list(blind)), *obstacles, 1.0)
-        for blind in ((), ("agents",), ("obstacles", "walls"))
-    }
+    with pytest.warns(UserWarning, match="blind_to"):
+        rows = {
+            blind: collision_rows(
+                p, v, 0.05, 1.0, BarrierConfig(blind_to=list(blind)), *obstacles, 1.0
+            )
+            for blind in ((), ("agents",), ("obstacles", "walls"))
+        }
     A, b, _, _ = rows[()]
     A_agents, b_agents, _, _ = rows[("agents",)]
     # rows: the other agent, the obstacle, 4 walls, the wedge row
@@ -209,14 +212,17 @@ def test_blind_to_leaves_out_a_group_and_its_k_nearest_slots():
     assert A_blind[..., 1:6, :].eq(0).all() and b_blind[..., 1:6].eq(1).all()
     torch.testing.assert_close(A_blind[..., 0, :], A[..., 0, :])
     # with k_nearest = 1, a row left out takes no slot: agent 0's nearest is then agent 1
-    cfg = BarrierConfig(blind_to=["obstacles"], k_nearest=1, wedge_rows=False)
+    with pytest.warns(UserWarning, match="blind_to"):
+        cfg = BarrierConfig(blind_to=["obstacles"], k_nearest=1, wedge_rows=False)
     A_k, _, _, _ = collision_rows(p, v, 0.05, 1.0, cfg, *obstacles)
     torch.testing.assert_close(A_k[0, 0, 0], A[0, 0, 0])
 
 
-def test_blind_to_names_a_bad_group():
+def test_blind_to_names_a_bad_group_and_warns_of_a_good_one():
     with pytest.raises(ValueError, match="blind_to must be one of"):
         BarrierConfig(blind_to=["agent"])
+    with pytest.warns(UserWarning, match=r"blind_to=\['walls'\].*does not keep"):
+        BarrierConfig(blind_to=["walls"])
 
 
 # ---------------------------------------------------------------- the transform

@@ -15,6 +15,7 @@ trailing elements.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -157,6 +158,12 @@ class BarrierConfig:
         self.cooperation = choice(Cooperation, self.cooperation, "cooperation")
         self.obstacle_plane = choice(ObstaclePlane, self.obstacle_plane, "obstacle_plane")
         self.blind_to = [choice(RowGroup, group, "blind_to") for group in self.blind_to]
+        if self.blind_to:  # never silent: the shield then keeps nothing away from these
+            warnings.warn(
+                f"BarrierConfig.blind_to={[g.value for g in self.blind_to]}: no barrier rows "
+                "against them, the shield does not keep agents away from them",
+                stacklevel=2,
+            )
         if self.barrier == "discrete" and self.gamma > 1:
             raise ValueError(
                 f"gamma is the decay in (0, 1] for barrier='discrete', got {self.gamma}"
