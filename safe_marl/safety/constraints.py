@@ -361,7 +361,9 @@ def component_rows(
 
     def unseen_far(gap: Tensor, visible: Tensor | None) -> Tensor:
         """``gap`` for ``k_nearest``, infinite where the row is not seen: it takes no slot."""
-        return gap if visible is None else gap.masked_fill(~visible, math.inf)
+        if cfg.k_nearest is None or visible is None:
+            return gap
+        return gap.masked_fill(~visible, math.inf)
 
     rows, rhs, weights, gaps, out = [], [], [], [], position.new_zeros(n, *batch)
     planes = []  # how far along each row the agent may go (inf: not seen), for wedge_rows
