@@ -220,7 +220,7 @@ def test_reference_controller_does_the_task_and_the_shield_cost_is_measured():
     assert steps[:4] == sorted(steps[:4]) and steps[0] > 0
     shielded = task_cost(PatrolConfig(), ShieldConfig(), "reference", 40, num_envs=40)
     assert shielded["violating_agent_steps"] == 0
-    assert shielded["checkin_steps"][0] > free["checkin_steps"][0]  # the shield's corner braking
+    assert shielded["checkin_steps"][0] > free["checkin_steps"][0]  # the shield's braking
     assert 0 < shielded["intervention_rate"] <= 1 and shielded["mean_correction"] > 0
 
 

@@ -451,12 +451,8 @@ def component_rows(
     if cfg.k_nearest is not None and sum(map(len, gaps)) > cfg.k_nearest:
         # keep only the k nearest entities' rows (gathered, not masked: the QP's cost grows
         # with its row count, so the per-agent cost stays flat however many agents there are)
-        gap = torch.cat(gaps)
-        nearest = (
-            gap.masked_fill(gap > cfg.sensing_radius, float("inf"))
-            .topk(cfg.k_nearest, dim=0, largest=False)
-            .indices
-        )
+        # rows not seen (beyond the sensing radius, blind_to) have infinite gaps: no slot
+        nearest = torch.cat(gaps).topk(cfg.k_nearest, dim=0, largest=False).indices
         rows = [torch.cat(rows, 1).gather(1, nearest.unsqueeze(0).expand(d, *nearest.shape))]
         rhs, weights = ([torch.cat(x).gather(0, nearest)] for x in (rhs, weights))
         planes = [torch.cat(planes).gather(0, nearest)] if planes else planes
