@@ -9,6 +9,10 @@ from collections.abc import Callable, Iterable
 import torch
 from torch import Tensor
 
+#: inductor splits kernels past 64 nodes (its default): the QP's unrolled search (~1,000
+#: elementwise nodes) would pass its intermediates through memory instead of registers
+FUSION_OPTIONS = {"max_fusion_size": 512}
+
 
 @functools.cache
 def compiled(fn: Callable[..., object]) -> Callable[..., object]:
@@ -17,9 +21,7 @@ def compiled(fn: Callable[..., object]) -> Callable[..., object]:
     # the caller marks it, :func:`dynamic_batch`; elsewhere on its first change): more than
     # dynamo's default of 8, past which it would silently run eagerly
     torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-    # inductor splits kernels past 64 nodes (its default): the QP's unrolled search (~1,000
-    # elementwise nodes) would pass its intermediates through memory instead of registers
-    return torch.compile(fn, options={"max_fusion_size": 512})
+    return torch.compile(fn, options=FUSION_OPTIONS)
 
 
 def dynamic_batch(tensors: Iterable[Tensor | None], dim: int = 0) -> None:

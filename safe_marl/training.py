@@ -260,6 +260,10 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     csv_file = open(csv_path, "a" if cfg.resume else "w", newline="")  # noqa: SIM115
     writer = None
     episode, t0 = start_episode, time.perf_counter()
+    # where the loop's time goes, in the summary: waiting for the collector (env, shield and
+    # exploring policy), the gradient updates and the evaluations during training
+    seconds = dict.fromkeys(("collection", "update", "evaluation"), 0.0)
+    mark = t0
     late_path = run_dir / LATE_EPISODE
     best_late = -1.0
     if cfg.resume and late_path.exists():
@@ -267,6 +271,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     bar = tqdm(total=cfg.train.episodes, initial=start_episode, desc="episodes", unit="ep")
     try:
         for batch in collector:
+            seconds["collection"] += time.perf_counter() - mark
             stats = episode_stats(batch, cfg.env.checkin_agents)
             take = min(cfg.train.num_envs, cfg.train.episodes - episode)
             rows = [
@@ -308,7 +313,9 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
             reward_key = ("next", "agents", "reward")
             transitions.set(reward_key, transitions.get(reward_key) * cfg.algorithm.reward_scale)
             replay.extend(transitions)
+            mark = time.perf_counter()
             losses = algo.learn(replay, cfg.algorithm.updates_per_batch, cfg.algorithm.batch_size)
+            seconds["update"] += time.perf_counter() - mark
             algo.explore[1].step(batch.numel())
             collector.update_policy_weights_()
 
@@ -329,8 +336,10 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                 and episode % cfg.train.eval_every < take
                 and episode < cfg.train.episodes
             ):
+                mark = time.perf_counter()
                 for name, value in evaluations(cfg, algo.policy, cfg.seed + 10_000)[0].items():
                     logger.log_scalar(f"eval/{name}", value, step=episode)
+                seconds["evaluation"] += time.perf_counter() - mark
             if episode >= cfg.train.episodes or (
                 cfg.train.checkpoint_every and episode % cfg.train.checkpoint_every < take
             ):
@@ -348,6 +357,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                 )
             if episode >= cfg.train.episodes:
                 break
+            mark = time.perf_counter()
     finally:
         bar.close()
         csv_file.close()
@@ -367,5 +377,6 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
         "episodes": episode,
         "collision_episodes": collisions,
         "train_seconds": time.perf_counter() - t0,
+        **{f"{phase}_seconds": value for phase, value in seconds.items()},
         **{f"final_eval_{k}": v for k, v in final.items()},
     }

@@ -46,6 +46,7 @@ from safe_marl.safety.qp import (
     prepare_instances,
     solve_safety_qp,
     tolerances,
+    unrepaired_solution,
 )
 from safe_marl.safety.qp.search import _search
 from safe_marl.safety.reference import solve_reference
@@ -855,6 +856,25 @@ def test_compiled_repair_matches_eager() -> None:
     torch.testing.assert_close(compiled.action, eager.action, rtol=0, atol=1e-5)
     for g_eager, g_compiled in zip(*grads, strict=True):  # gradients reach ~1e5 here
         torch.testing.assert_close(g_compiled, g_eager, rtol=1e-4, atol=1e-3)
+
+
+def test_the_unrepaired_solution_is_the_solvers_or_says_it_is_not() -> None:
+    """``unrepaired_solution`` (the projection loss's pass inside the compiled update) returns
+    ``solve_safety_qp``'s actions when no instance needs the repair, and flags a batch in which
+    one does (an infeasible instance), so that the caller solves it again."""
+    g = torch.Generator().manual_seed(0)
+    u = torch.rand(50, 2, 2, generator=g) * 4 - 2
+    A = torch.randn(50, 2, 8, 2, generator=g)
+    A = A / A.norm(dim=-1, keepdim=True)
+    b = torch.rand(50, 2, 8, generator=g) * 0.8 + 0.1  # every set holds a disc around 0
+    action, repair = unrepaired_solution(u, A, b, 1.0)
+    assert not repair
+    solved = solve_safety_qp(u, A, b, a_max=1.0)
+    assert (solved.active_rows > 0).float().mean() > 0.5  # the rows were at work
+    torch.testing.assert_close(action, solved.action, rtol=0, atol=1e-6)
+    b[7, 1, 0], A[7, 1, 0] = -2.0, torch.tensor([1.0, 0.0])  # u_x <= -2 misses the bound
+    assert solve_safety_qp(u, A, b, a_max=1.0).infeasible[7, 1]
+    assert unrepaired_solution(u, A, b, 1.0)[1]
 
 
 def test_action_layout_does_not_depend_on_repairs() -> None:

@@ -54,6 +54,9 @@ def test_train_end_to_end_then_resume(tmp_path, experiment):
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
     assert state["episodes"] == 6
     assert (tmp_path / "final_eval.pt").exists() and (tmp_path / "summary.json").exists()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    phases = [summary[f"{phase}_seconds"] for phase in ("collection", "update", "evaluation")]
+    assert all(t > 0 for t in phases) and sum(phases) < summary["train_seconds"]
     assert (tmp_path / ".hydra" / "config.yaml").exists()
 
     # a crash after the checkpoint left rows the resumed run collects again: they are replaced

@@ -33,7 +33,8 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 
 from safe_marl.algorithms.networks import BatchedMLP
 from safe_marl.checks import choice, require_finite
-from safe_marl.safety.qp import solve_safety_qp
+from safe_marl.compiling import FUSION_OPTIONS
+from safe_marl.safety.qp import solve_safety_qp, unrepaired_solution
 
 GROUP = "agents"
 
@@ -167,6 +168,14 @@ class ProjectionLoss:
         A, b, weight = (batch.get(key)[: len(action)] for key in SAFE_SET_KEYS)
         return self.project(action, A, b, weight, compile)
 
+    def unrepaired_target(self, batch: TensorDictBase, action: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`target` without the solver's rare repair, and whether some sample needs it
+        (then :meth:`target` is the answer): for a compiled graph that holds the actor's loss
+        (:func:`~safe_marl.safety.qp.unrepaired_solution`)."""
+        A, b = (batch.get(key)[: len(action)] for key in SAFE_SET_KEYS[:2])
+        with torch.no_grad():
+            return unrepaired_solution(action.detach(), A, b, self.a_max)
+
     def project(
         self, action: Tensor, A: Tensor, b: Tensor, weight: Tensor, compile: bool = False
     ) -> Tensor:
@@ -257,20 +266,26 @@ def make_update(
     jointly), the optimiser step and the soft target update. With ``projection``, the actor's
     loss adds its term for ``policy``'s action on the batch's first samples. With
     ``compile_options``, the losses and the step are each one ``torch.compile`` call, the
-    projection's QP compiled apart, and the backward runs between them; from the third call
-    with a batch size, dynamo's guards are skipped."""
+    projection's QP in the losses' graph (a sample that needs the solver's repair makes it
+    solve the minibatch again, compiled apart), and the backward runs between them; from the
+    third call with a batch size, dynamo's guards are skipped."""
     parameters = list(loss.parameters())
     samples = None if projection is None else projection.samples
+    fused = compile_options is not None and projection is not None
 
-    def objective(batch: TensorDictBase) -> tuple[Tensor, TensorDictBase, Tensor | None]:
+    def objective(
+        batch: TensorDictBase,
+    ) -> tuple[Tensor, TensorDictBase, Tensor | None, Tensor | None, Tensor | None]:
         losses = loss(batch)
-        action = None
+        action = target = repair = None
         if projection is not None:
             # the actor's forward once more: DDPGLoss does not return the action it evaluated
             sub = batch.select(*policy.in_keys)[:samples]
             action = policy(sub).get(policy.out_keys[-1])
+        if fused:  # one compiled call: the QP's own graphs cost more to call than to run here
+            target, repair = projection.unrepaired_target(batch, action)
         total = losses["loss_actor"] + losses["loss_value"]
-        return total, losses.select("loss_actor", "loss_value"), action
+        return total, losses.select("loss_actor", "loss_value"), action, target, repair
 
     # the optimiser's own step: its wrappers run step hooks (this optimiser has none) and switch
     # the grad mode between graph breaks, which split a compiled step; no_grad switches it here
@@ -287,16 +302,18 @@ def make_update(
     if compile_options is not None:
         # compiled apart: a backward inside one compiled function is a graph break, at which
         # dynamo traces everything before it a second time
-        objective = torch.compile(_own_code(objective), options=compile_options)
+        objective_options = {**compile_options, **FUSION_OPTIONS} if fused else compile_options
+        objective = torch.compile(_own_code(objective), options=objective_options)
         step = torch.compile(_own_code(step), options=compile_options)
 
     def update(batch: TensorDictBase, warm: bool = False) -> TensorDictBase:
-        # warm: the two compiled calls skip their guards; the projection's QP keeps them: its
-        # repair graph compiles when a minibatch first needs it, however late
+        # warm: the two compiled calls skip their guards; the projection's own QP keeps them:
+        # its graphs compile when a minibatch first needs the repair, however late
         with _skipping_guards(warm):
-            total, losses, action = objective(batch)
+            total, losses, action, target, repair = objective(batch)
         if projection is not None:
-            target = projection.target(batch, action, compile=compile_options is not None)
+            if target is None or repair:
+                target = projection.target(batch, action, compile=compile_options is not None)
             distance = projection_distance(action, target)
             losses.set("loss_projection", distance)
             total = total + projection.weight * distance

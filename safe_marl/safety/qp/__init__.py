@@ -11,6 +11,7 @@ from safe_marl.safety.qp.solver import (
     solve_components,
     solve_prepared,
     solve_safety_qp,
+    unrepaired_solution,
     unrolls,
 )
 
@@ -24,5 +25,6 @@ __all__ = [
     "solve_components",
     "solve_prepared",
     "solve_safety_qp",
+    "unrepaired_solution",
     "unrolls",
 ]

@@ -230,13 +230,8 @@ def solve_safety_qp(
         raise ValueError(f"a_max must be > 0, got {a_max}")
     else:
         radius = u_hat.new_full((batch.numel(),), a_max)
-    N, k_lin = batch.numel(), A.shape[-2]  # explicit shapes: reshape(-1, 0, d) is ambiguous
-    # component-first views; prepare_instances copies them into contiguous blocks
-    u_c, A_c, b_c = (
-        u_hat.reshape(N, d).T,
-        A.reshape(N, k_lin, d).permute(2, 1, 0),
-        b.reshape(N, k_lin).T,
-    )
+    N, k_lin = batch.numel(), A.shape[-2]
+    u_c, A_c, b_c = _component_first(u_hat, A, b)
     mask_c, weight_c = (
         None if x is None else x.reshape(N, k_lin).T for x in (row_mask, relax_weight)
     )
@@ -258,6 +253,32 @@ def solve_safety_qp(
     ]
     fields = (p[0] if len(p) == 1 else torch.cat(p) for p in zip(*parts, strict=True))
     return QPSolution(*(x.reshape(batch + x.shape[1:]) for x in fields))
+
+
+def _component_first(u_hat: Tensor, A: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Instances ``[*B, d]``, ``[*B, k, d]``, ``[*B, k]`` as the component-first views
+    ``[d, N]``, ``[d, k, N]``, ``[k, N]`` that :func:`prepare_instances` copies into contiguous
+    blocks."""
+    N, k, d = u_hat.shape[:-1].numel(), A.shape[-2], u_hat.shape[-1]
+    # explicit shapes: reshape(-1, 0, d) is ambiguous
+    return u_hat.reshape(N, d).T, A.reshape(N, k, d).permute(2, 1, 0), b.reshape(N, k).T
+
+
+def unrepaired_solution(u_hat: Tensor, A: Tensor, b: Tensor, a_max: float) -> tuple[Tensor, Tensor]:
+    """:func:`solve_safety_qp`'s action for the norm bound ``a_max`` (``[*B, d]``, rows ``A``
+    ``[*B, k, d]``, ``b`` ``[*B, k]``), without the repair of the instances :func:`to_repair`
+    flags, and whether there are any (a 0-d bool tensor): when there are none, the action is
+    :func:`solve_safety_qp`'s. Unchecked, with no host sync, so that a caller's compiled graph
+    can hold it (the projection loss's, :func:`~safe_marl.algorithms.maddpg.make_update`);
+    the search is unrolled as ``solve_safety_qp(compile=True)`` unrolls it."""
+    k_lin = A.shape[-2]
+    u_c, A_c, b_c = _component_first(u_hat, A, b)
+    radius = u_c.new_full(u_c.shape[1:], a_max)
+    *prepared, degenerate = screened_instances(u_c, A_c, b_c, None, radius, "norm")
+    *solution, repair = batch_pass(*prepared, unroll=unrolls(k_lin, len(u_c), "norm"))
+    fix = to_repair(solution[0], repair, prepared, k_lin, degenerate)
+    action, _ = bounded(solution[0], prepared, k_lin, degenerate)
+    return action.view(u_hat.shape), fix.any()
 
 
 def solve_components(
