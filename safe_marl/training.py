@@ -6,6 +6,8 @@ from __future__ import annotations
 import csv
 import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict
 from enum import Enum
 from pathlib import Path
@@ -207,6 +209,16 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
+@contextmanager
+def _timed(seconds: dict[str, float], phase: str) -> Iterator[None]:
+    """Add the time the block takes to ``seconds[phase]``."""
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        seconds[phase] += time.perf_counter() - start
+
+
 def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     """Train for ``cfg.train.episodes`` episodes; write per-episode metrics, checkpoints and the
     final evaluation's trajectories into ``run_dir``. Returns summary numbers."""
@@ -263,7 +275,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     # where the loop's time goes, in the summary: waiting for the collector (env, shield and
     # exploring policy), the gradient updates and the evaluations during training
     seconds = dict.fromkeys(("collection", "update", "evaluation"), 0.0)
-    mark = t0
+    collecting_since = t0
     late_path = run_dir / LATE_EPISODE
     best_late = -1.0
     if cfg.resume and late_path.exists():
@@ -271,7 +283,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
     bar = tqdm(total=cfg.train.episodes, initial=start_episode, desc="episodes", unit="ep")
     try:
         for batch in collector:
-            seconds["collection"] += time.perf_counter() - mark
+            seconds["collection"] += time.perf_counter() - collecting_since
             stats = episode_stats(batch, cfg.env.checkin_agents)
             take = min(cfg.train.num_envs, cfg.train.episodes - episode)
             rows = [
@@ -313,9 +325,10 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
             reward_key = ("next", "agents", "reward")
             transitions.set(reward_key, transitions.get(reward_key) * cfg.algorithm.reward_scale)
             replay.extend(transitions)
-            mark = time.perf_counter()
-            losses = algo.learn(replay, cfg.algorithm.updates_per_batch, cfg.algorithm.batch_size)
-            seconds["update"] += time.perf_counter() - mark
+            with _timed(seconds, "update"):
+                losses = algo.learn(
+                    replay, cfg.algorithm.updates_per_batch, cfg.algorithm.batch_size
+                )
             algo.explore[1].step(batch.numel())
             collector.update_policy_weights_()
 
@@ -336,10 +349,10 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                 and episode % cfg.train.eval_every < take
                 and episode < cfg.train.episodes
             ):
-                mark = time.perf_counter()
-                for name, value in evaluations(cfg, algo.policy, cfg.seed + 10_000)[0].items():
+                with _timed(seconds, "evaluation"):
+                    evaluated = evaluations(cfg, algo.policy, cfg.seed + 10_000)[0]
+                for name, value in evaluated.items():
                     logger.log_scalar(f"eval/{name}", value, step=episode)
-                seconds["evaluation"] += time.perf_counter() - mark
             if episode >= cfg.train.episodes or (
                 cfg.train.checkpoint_every and episode % cfg.train.checkpoint_every < take
             ):
@@ -357,7 +370,7 @@ def train(cfg: Config, run_dir: Path) -> dict[str, float]:
                 )
             if episode >= cfg.train.episodes:
                 break
-            mark = time.perf_counter()
+            collecting_since = time.perf_counter()
     finally:
         bar.close()
         csv_file.close()
