@@ -172,7 +172,7 @@ class ProjectionLoss:
         """:meth:`target` without the solver's rare repair, and whether some sample needs it
         (then :meth:`target` is the answer): for a compiled graph that holds the actor's loss
         (:func:`~safe_marl.safety.qp.unrepaired_solution`)."""
-        A, b = (batch.get(key)[: len(action)] for key in SAFE_SET_KEYS[:2])
+        A, b, _ = (batch.get(key)[: len(action)] for key in SAFE_SET_KEYS)  # no repair: no weights
         with torch.no_grad():
             return unrepaired_solution(action.detach(), A, b, self.a_max)
 
